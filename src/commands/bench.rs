@@ -1,4 +1,4 @@
-//! `sparkvla bench labels|loader`: throughput on this machine, with the ratio against a
+//! `sparkvla bench labels|loader|import`: throughput on this machine, with the ratio against a
 //! numpy / pyarrow reference doing the same work, run as a child process on the same data.
 
 use crate::progress;
@@ -24,6 +24,10 @@ pub enum BenchCommand {
     Loader(LoaderBench),
     /// Time `import mcap` on a synthetic recording (20 Hz state/action, two 30 Hz JPEG cameras).
     Import(ImportBench),
+    /// Time a training step (forward + backward + AdamW) of the scoring head, against PyTorch.
+    Scorer(super::bench_model::ScorerBench),
+    /// Time a training step of the whole selector and the latency of one decision.
+    Selector(super::bench_model::SelectorBench),
 }
 
 #[derive(Debug, Args)]
@@ -49,10 +53,11 @@ enum Synthetic {
 pub struct ReferenceArgs {
     /// Skip the Python reference run.
     #[arg(long)]
-    no_reference: bool,
-    /// Python interpreter for the reference (default: .venv/bin/python if present, else python3).
+    pub no_reference: bool,
+    /// Python interpreter for the reference (default: .venv/bin/python if present, else python3;
+    /// the scorer bench prefers .venv-torch/bin/python).
     #[arg(long)]
-    python: Option<PathBuf>,
+    pub python: Option<PathBuf>,
 }
 
 #[derive(Debug, Args)]
@@ -87,12 +92,14 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Labels(args) => labels(args),
         BenchCommand::Loader(args) => loader(args),
         BenchCommand::Import(args) => import(args),
+        BenchCommand::Scorer(args) => super::bench_model::scorer(args),
+        BenchCommand::Selector(args) => super::bench_model::selector(args),
     }
 }
 
 /// A file of the source tree, from the working directory or else from where this binary was
 /// built, so benches run from any folder of a checkout.
-fn repo_file(relative: &str) -> PathBuf {
+pub(super) fn repo_file(relative: &str) -> PathBuf {
     let here = PathBuf::from(relative);
     if here.exists() { here } else { Path::new(env!("CARGO_MANIFEST_DIR")).join(relative) }
 }
@@ -106,7 +113,7 @@ fn python(args: &ReferenceArgs) -> PathBuf {
 
 /// Runs a reference script and parses the JSON object it prints last. A missing interpreter
 /// or package is reported, not fatal: the Rust figures stand on their own.
-fn run_reference<T: for<'de> Deserialize<'de>>(
+pub(super) fn run_reference<T: for<'de> Deserialize<'de>>(
     args: &ReferenceArgs,
     script: &str,
     script_args: &[String],

@@ -1,6 +1,7 @@
 //! One module per top-level command.
 
 pub mod bench;
+pub mod bench_model;
 pub mod dataset;
 pub mod import;
 pub mod labels;

@@ -1,0 +1,11 @@
+//! Building blocks shared by the vision tower, the backbone and the selector heads.
+
+pub mod attention;
+pub mod mlp;
+pub mod norm;
+pub mod rope;
+
+pub use attention::{blocked_keys, prefix_lm_mask, scaled_dot_product};
+pub use mlp::{GeGlu, GeGluConfig, GeluMlp, GeluMlpConfig};
+pub use norm::{GemmaRmsNorm, GemmaRmsNormConfig};
+pub use rope::Rope;

@@ -1,0 +1,217 @@
+//! The stop-aware action-prefix selector: vision tower → anchor-guided pruning →
+//! shallow backbone pass (`m_t`) → unified scorer over `[STOP, prefix 1..H]`.
+//!
+//! The anchor is a per-subtask quantity: [`Selector::anchor`] turns the planner's
+//! penultimate states of the subtasks so far into `α_k` once, and every decision
+//! of that subtask reuses it through [`SelectorInput::anchor`].
+//!
+//! Shape legend: `b` batch, `c` cameras, `k` subtasks so far, `H` horizon,
+//! `d_a` action width, `d_s` state width, `d` backbone width.
+
+use burn::config::Config;
+use burn::module::{Lora, Module, ParamGroup};
+use burn::tensor::{Bool, Device, Tensor};
+
+use crate::anchor::{Anchor, AnchorConfig};
+use crate::context::{Commands, Context, ContextConfig};
+use crate::pruning::{Pruning, PruningConfig};
+use crate::scorer::{Scorer, ScorerConfig};
+use crate::vision::{Vision, VisionConfig};
+
+/// LoRA on the context layers.
+#[derive(Config, Debug, PartialEq)]
+pub struct LoraConfig {
+    /// Rank. Default: 16 (paper).
+    #[config(default = 16)]
+    pub rank: usize,
+    /// Scaling numerator; adapters add `alpha / rank · A B`. Default: 16 (paper).
+    #[config(default = 16.0)]
+    pub alpha: f64,
+}
+
+/// Configuration of the whole selector.
+#[derive(Config, Debug, PartialEq)]
+pub struct SelectorConfig {
+    /// SigLIP tower.
+    pub vision: VisionConfig,
+    /// `MLP_anchor` and history attention.
+    pub anchor: AnchorConfig,
+    /// Coordinate module and `W_v`.
+    pub pruning: PruningConfig,
+    /// Shallow backbone pass and `MLP_s`.
+    pub context: ContextConfig,
+    /// Scoring head.
+    pub scorer: ScorerConfig,
+    /// Adapters on the context layers.
+    pub lora: LoraConfig,
+    /// Cameras per observation.
+    pub cameras: usize,
+}
+
+impl SelectorConfig {
+    /// Builds every part with fresh weights (the frozen parts are loaded afterwards).
+    pub fn init(&self, device: &Device) -> Selector {
+        Selector {
+            vision: self.vision.init(device),
+            anchor: self.anchor.init(device),
+            pruning: self.pruning.init(device),
+            context: self.context.init(device),
+            scorer: self.scorer.init(device),
+        }
+    }
+
+    /// Chunk horizon `H`.
+    pub fn horizon(&self) -> usize {
+        self.scorer.horizon
+    }
+}
+
+/// The selector.
+#[derive(Module, Debug)]
+pub struct Selector {
+    /// Frozen SigLIP tower (shared with the planner).
+    pub vision: Vision,
+    /// Anchor MLP and history attention.
+    pub anchor: Anchor,
+    /// Coordinate module and `W_v`.
+    pub pruning: Pruning,
+    /// `MLP_s` and backbone layers `1..ℓ_m`.
+    pub context: Context,
+    /// Unified scorer.
+    pub scorer: Scorer,
+}
+
+/// One batch of decisions.
+#[derive(Debug)]
+pub struct SelectorInput {
+    /// Camera images scaled to `[-1, 1]`: `[b, c, 3, image, image]`.
+    pub images: Tensor<5>,
+    /// Normalised state `[b, d_s]`.
+    pub state: Tensor<2>,
+    /// The current subtask command.
+    pub commands: Commands,
+    /// Cached fused anchor `α_k`: `[b, d]`.
+    pub anchor: Tensor<2>,
+    /// Proposed chunk, normalised: `[b, H, d_a]`.
+    pub actions: Tensor<3>,
+    /// Candidate validity `v_0 … v_H`: `[b, H + 1]`.
+    pub valid: Tensor<2, Bool>,
+}
+
+/// Scores and the intermediate quantities a caller may want to inspect.
+#[derive(Debug)]
+pub struct SelectorOutput {
+    /// `s_0 … s_H`: `[b, H + 1]`.
+    pub scores: Tensor<2>,
+    /// Pruning coordinates `[b, c, K, 2]`.
+    pub coordinates: Tensor<4>,
+    /// `m_t`: `[b, d]`.
+    pub hidden: Tensor<2>,
+}
+
+impl Selector {
+    /// Fused anchors from planner penultimate states.
+    ///
+    /// # Shapes
+    /// - `planner_states`: `[b, k, d]`, subtasks in order, right-padded
+    /// - `lengths`: pool length per row (the current subtask is the last)
+    /// - output: `[b, d]`
+    pub fn anchor(&self, planner_states: Tensor<3>, lengths: &[usize]) -> Tensor<2> {
+        self.anchor.fuse(self.anchor.raw(planner_states), lengths)
+    }
+
+    /// Scores one batch of decisions.
+    pub fn forward(&self, input: SelectorInput) -> SelectorOutput {
+        let visual = self.vision.forward_cameras(input.images); // [b, c, n, d_v]
+        self.forward_visual(visual, input.state, &input.commands, input.anchor, input.actions, input.valid)
+    }
+
+    /// As [`Selector::forward`], from precomputed (frozen) vision tokens `[b, c, n, d_v]`.
+    pub fn forward_visual(
+        &self,
+        visual: Tensor<4>,
+        state: Tensor<2>,
+        commands: &Commands,
+        anchor: Tensor<2>,
+        actions: Tensor<3>,
+        valid: Tensor<2, Bool>,
+    ) -> SelectorOutput {
+        let pruned = self.pruning.forward(anchor.clone(), visual);
+        let hidden = self.context.forward(pruned.tokens, state, commands); // [b, d]
+        let scores = self.scorer.forward(anchor, hidden.clone(), actions, valid);
+        SelectorOutput { scores, coordinates: pruned.coordinates, hidden }
+    }
+
+    /// Selector-phase training set-up: the vision tower and the backbone base are
+    /// frozen, LoRA adapters go on q/k/v/o and gate/up/down of the context layers,
+    /// and everything else (anchor, pruning, `MLP_s`, scorer) stays trainable.
+    pub fn with_lora(self, lora: &LoraConfig) -> Self {
+        let projections =
+            ParamGroup::from_regex(r"\.(q_proj|k_proj|v_proj|o_proj|gate_proj|up_proj|down_proj)\.weight$")
+                .expect("static pattern");
+        let mut context = self.context;
+        context.backbone.layers =
+            context.backbone.layers.apply_lora(Lora::new(lora.rank, lora.alpha).set_param_group(projections));
+        context.backbone.embed_tokens = context.backbone.embed_tokens.no_grad();
+        context.backbone.norm = context.backbone.norm.no_grad();
+        Self { vision: self.vision.no_grad(), context, ..self }
+    }
+}
+
+/// What the selector chose at one decision.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Decision {
+    /// End the current subtask.
+    Stop,
+    /// Execute the first `n` actions of the chunk, `1 ≤ n ≤ H`, then re-observe.
+    Prefix(usize),
+}
+
+/// Argmax over valid candidates (invalid scores count as −∞). Ties go to the
+/// earlier candidate, so STOP wins a tie with any prefix.
+///
+/// # Panics
+/// If `scores` and `valid` differ in length, or `valid[0]` (STOP) is false.
+pub fn decide(scores: &[f32], valid: &[bool]) -> Decision {
+    assert_eq!(scores.len(), valid.len(), "one validity flag per candidate");
+    assert!(valid.first().copied().unwrap_or(false), "STOP is always a valid candidate");
+    let mut best = 0;
+    for (i, (&score, &ok)) in scores.iter().zip(valid).enumerate().skip(1) {
+        if ok && score > scores[best] {
+            best = i;
+        }
+    }
+    if best == 0 { Decision::Stop } else { Decision::Prefix(best) }
+}
+
+/// [`decide`] for every row of a batch.
+///
+/// # Shapes
+/// - `scores`: `[b, H + 1]`; `valid`: `[b, H + 1]`
+pub fn decide_batch(scores: &Tensor<2>, valid: &Tensor<2, Bool>) -> Vec<Decision> {
+    let [b, candidates] = scores.dims();
+    let scores = scores.to_data().convert::<f32>().try_to_vec::<f32>().expect("f32 scores");
+    let valid = valid.to_data().try_to_vec::<bool>().expect("bool validity");
+    (0..b)
+        .map(|i| {
+            decide(
+                &scores[i * candidates..(i + 1) * candidates],
+                &valid[i * candidates..(i + 1) * candidates],
+            )
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn decide_ignores_invalid_candidates() {
+        let scores = [0.1, 0.5, 9.0, 0.3];
+        assert_eq!(decide(&scores, &[true, true, false, true]), Decision::Prefix(1));
+        assert_eq!(decide(&scores, &[true, false, false, false]), Decision::Stop);
+        assert_eq!(decide(&[1.0, 1.0, 0.0], &[true, true, true]), Decision::Stop);
+        assert_eq!(decide(&[f32::NEG_INFINITY, -5.0], &[true, true]), Decision::Prefix(1));
+    }
+}

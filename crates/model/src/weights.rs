@@ -1,0 +1,251 @@
+//! Loading pretrained weights from HF, PaliGemma and LeRobot π0.5 safetensors, and
+//! saving / loading the selector's trainable weights.
+//!
+//! Module field names mirror the HF module trees, so each source layout differs
+//! from ours only by a key prefix. The remapping table, tried in order, for the
+//! first prefix under which the part's marker key exists:
+//!
+//! | part | marker key | prefixes (HF SigLIP / Gemma · PaliGemma hub · PaliGemma ≥ 4.52 · π0.5) |
+//! |---|---|---|
+//! | vision | `embeddings.patch_embedding.weight` | `vision_model.` · `vision_tower.vision_model.` · `model.vision_tower.vision_model.` · `paligemma_with_expert.paligemma.model.vision_tower.vision_model.` |
+//! | backbone | `layers.0.self_attn.q_proj.weight` | `` · `model.` · `language_model.model.` · `model.language_model.` · `paligemma_with_expert.paligemma.model.language_model.` |
+//! | projector | `linear.weight` | `multi_modal_projector.` · `model.multi_modal_projector.` · `paligemma_with_expert.paligemma.model.multi_modal_projector.` |
+//!
+//! PyTorch `Linear` weights are `[out, in]` and are transposed on load; LayerNorm
+//! `weight`/`bias` become burn's `gamma`/`beta`. A module that holds only some of
+//! the checkpoint's layers (the context pass) loads just those. Tied LM heads need
+//! nothing: the planner reuses `embed_tokens`.
+
+use std::path::{Path, PathBuf};
+
+use burn::module::{Module, ModuleMapper, Param};
+use burn::store::{ModuleSnapshot, ModuleStore, PyTorchToBurnAdapter, SafetensorsStore};
+use burn::tensor::{FloatDType, Tensor};
+
+use crate::backbone::Backbone;
+use crate::error::ModelError;
+use crate::planner::{Planner, Projector};
+use crate::selector::Selector;
+use crate::vision::Vision;
+
+/// A part of the model with its own prefix in checkpoints.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Part {
+    /// SigLIP tower.
+    Vision,
+    /// Gemma decoder.
+    Backbone,
+    /// PaliGemma's vision-to-text projector.
+    Projector,
+}
+
+impl Part {
+    /// The key that identifies this part under a prefix.
+    pub fn marker(self) -> &'static str {
+        match self {
+            Part::Vision => "embeddings.patch_embedding.weight",
+            Part::Backbone => "layers.0.self_attn.q_proj.weight",
+            Part::Projector => "linear.weight",
+        }
+    }
+
+    /// Known prefixes, most specific first.
+    pub fn prefixes(self) -> &'static [&'static str] {
+        match self {
+            Part::Vision => &[
+                "paligemma_with_expert.paligemma.model.vision_tower.vision_model.",
+                "model.vision_tower.vision_model.",
+                "vision_tower.vision_model.",
+                "vision_model.",
+            ],
+            Part::Backbone => &[
+                "paligemma_with_expert.paligemma.model.language_model.",
+                "model.language_model.",
+                "language_model.model.",
+                "model.",
+                "",
+            ],
+            Part::Projector => &[
+                "paligemma_with_expert.paligemma.model.multi_modal_projector.",
+                "model.multi_modal_projector.",
+                "multi_modal_projector.",
+            ],
+        }
+    }
+}
+
+/// What one load applied and left out.
+#[derive(Clone, Debug, Default)]
+pub struct LoadReport {
+    /// The checkpoint.
+    pub path: PathBuf,
+    /// Prefix the part was found under.
+    pub prefix: String,
+    /// Module paths that received a tensor.
+    pub applied: Vec<String>,
+    /// Checkpoint keys under the part's prefix that the module has no place for
+    /// (e.g. layers beyond those it holds), in the checkpoint's naming.
+    pub unused: Vec<String>,
+}
+
+/// Finds the prefix of `part` among `keys`.
+pub fn find_prefix(part: Part, keys: &[String]) -> Option<&'static str> {
+    part.prefixes().iter().copied().find(|prefix| {
+        let marker = format!("{prefix}{}", part.marker());
+        keys.iter().any(|k| *k == marker)
+    })
+}
+
+fn checkpoint_error(path: &Path, message: impl ToString) -> ModelError {
+    ModelError::Checkpoint { path: path.to_owned(), message: message.to_string() }
+}
+
+/// Loads one part into `module`, which keeps its own float dtype. Every tensor the
+/// module holds must be present with the right shape.
+pub fn load_part<M: ModuleSnapshot>(
+    module: &mut M,
+    part: Part,
+    path: &Path,
+) -> Result<LoadReport, ModelError> {
+    if !path.is_file() {
+        return Err(ModelError::io(path, std::io::Error::from(std::io::ErrorKind::NotFound)));
+    }
+    let mut probe = SafetensorsStore::from_file(path);
+    let keys = probe.keys().map_err(|e| checkpoint_error(path, e))?;
+    let prefix = find_prefix(part, &keys).ok_or_else(|| {
+        checkpoint_error(
+            path,
+            format!("no {part:?} weights: no key ends in `{}` under a known prefix", part.marker()),
+        )
+    })?;
+    let dtypes = float_dtypes(module);
+    let mut store = SafetensorsStore::from_file(path)
+        .with_from_adapter(PyTorchToBurnAdapter)
+        .allow_partial(true)
+        .validate(true);
+    if !prefix.is_empty() {
+        store = store.with_key_remapping(format!("^{}", prefix.replace('.', r"\.")), "");
+    }
+    let result = module.load_from(&mut store).map_err(|e| checkpoint_error(path, e))?;
+    if let Some(error) = result.errors.first() {
+        return Err(match error {
+            burn::store::ApplyError::ShapeMismatch { path: key, expected, found } => ModelError::Shape {
+                path: path.to_owned(),
+                key: format!("{prefix}{key}"),
+                expected: expected.to_vec(),
+                found: found.to_vec(),
+            },
+            other => checkpoint_error(path, other),
+        });
+    }
+    if !result.missing.is_empty() {
+        return Err(ModelError::Missing {
+            path: path.to_owned(),
+            missing: result.missing.iter().map(|(key, _)| format!("{prefix}{key}")).collect(),
+        });
+    }
+    // Keys outside the prefix belong to other parts; only ours count as unused.
+    let unused = result
+        .unused
+        .iter()
+        .filter(|key| prefix.is_empty() || keys.iter().any(|k| k.strip_prefix(prefix) == Some(key.as_str())))
+        .map(|key| format!("{prefix}{key}"))
+        .collect();
+    *module = cast_floats(module.clone(), dtypes);
+    Ok(LoadReport { path: path.to_owned(), prefix: prefix.to_owned(), applied: result.applied, unused })
+}
+
+/// Loads the SigLIP tower.
+pub fn load_vision(vision: &mut Vision, path: &Path) -> Result<LoadReport, ModelError> {
+    load_part(vision, Part::Vision, path)
+}
+
+/// Loads the Gemma decoder (only the layers `backbone` holds).
+pub fn load_backbone(backbone: &mut Backbone, path: &Path) -> Result<LoadReport, ModelError> {
+    load_part(backbone, Part::Backbone, path)
+}
+
+/// Loads the projector.
+pub fn load_projector(projector: &mut Projector, path: &Path) -> Result<LoadReport, ModelError> {
+    load_part(projector, Part::Projector, path)
+}
+
+/// Loads a whole planner from a PaliGemma or π0.5 checkpoint.
+pub fn load_planner(planner: &mut Planner, path: &Path) -> Result<[LoadReport; 3], ModelError> {
+    Ok([
+        load_vision(&mut planner.vision_tower, path)?,
+        load_projector(&mut planner.multi_modal_projector, path)?,
+        load_backbone(&mut planner.language_model, path)?,
+    ])
+}
+
+/// The dtype of the module's first float parameter (the run's float type), if any.
+fn float_dtypes<M: Module>(module: &M) -> Option<FloatDType> {
+    struct First(Option<FloatDType>);
+    impl burn::module::ModuleVisitor for First {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if self.0.is_none() {
+                self.0 = Some(param.val().dtype().into());
+            }
+        }
+    }
+    let mut first = First(None);
+    module.visit(&mut first);
+    first.0
+}
+
+/// Casts every float parameter to `dtype` (checkpoints keep their own dtype on load).
+pub fn cast_floats<M: Module>(module: M, dtype: Option<FloatDType>) -> M {
+    struct Cast(FloatDType);
+    impl ModuleMapper for Cast {
+        fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            let dtype = self.0;
+            param.map(|t| if FloatDType::from(t.dtype()) == dtype { t } else { t.cast(dtype) })
+        }
+    }
+    match dtype {
+        Some(dtype) => module.map(&mut Cast(dtype)),
+        None => module,
+    }
+}
+
+/// Whether a selector module path belongs to a trainable part: everything except
+/// the vision tower and the context backbone's base weights (LoRA factors count).
+pub fn is_trainable(path: &str) -> bool {
+    ["anchor.", "pruning.", "scorer.", "context.state_mlp."].iter().any(|p| path.starts_with(p))
+        || path.contains(".lora.")
+}
+
+fn trainable_filter(path: &str, _container: &str) -> bool {
+    is_trainable(path)
+}
+
+/// Writes the trainable selector weights (and LoRA factors) as safetensors.
+pub fn save_trainable(selector: &Selector, path: &Path) -> Result<(), ModelError> {
+    let mut store = SafetensorsStore::from_file(path).with_predicate(trainable_filter).overwrite(true);
+    selector.save_into(&mut store).map_err(|e| checkpoint_error(path, e))
+}
+
+/// Reads weights written by [`save_trainable`]; every trainable tensor must be there.
+pub fn load_trainable(selector: &mut Selector, path: &Path) -> Result<LoadReport, ModelError> {
+    if !path.is_file() {
+        return Err(ModelError::io(path, std::io::Error::from(std::io::ErrorKind::NotFound)));
+    }
+    let mut store =
+        SafetensorsStore::from_file(path).with_predicate(trainable_filter).allow_partial(true).validate(true);
+    let result = selector.load_from(&mut store).map_err(|e| checkpoint_error(path, e))?;
+    if let Some(error) = result.errors.first() {
+        return Err(checkpoint_error(path, error));
+    }
+    let missing: Vec<String> =
+        result.missing.into_iter().map(|(k, _)| k).filter(|k| is_trainable(k)).collect();
+    if !missing.is_empty() {
+        return Err(ModelError::Missing { path: path.to_owned(), missing });
+    }
+    Ok(LoadReport {
+        path: path.to_owned(),
+        prefix: String::new(),
+        applied: result.applied,
+        unused: result.unused,
+    })
+}

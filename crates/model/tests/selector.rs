@@ -1,0 +1,179 @@
+//! The whole selector on the mini preset: shapes, the anchor cache path, LoRA
+//! starting as the identity, which parameters train in selector mode, and the
+//! trainable-weight file round trip.
+
+use std::path::Path;
+
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
+use burn::tensor::{Bool, Device, Tensor, TensorData};
+use sparkvla_model::context::Commands;
+use sparkvla_model::selector::LoraConfig;
+use sparkvla_model::weights::{is_trainable, load_trainable, save_trainable};
+use sparkvla_model::{ModelPreset, Selector, SelectorConfig, SelectorInput, decide_batch};
+
+fn preset() -> ModelPreset {
+    ModelPreset::from_file(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/mini.toml")).unwrap()
+}
+
+fn uniform<const D: usize>(shape: [usize; D], seed: u64, device: &Device) -> Tensor<D> {
+    let count: usize = shape.iter().product();
+    let mut state = seed;
+    let values = (0..count)
+        .map(|_| {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((state >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        })
+        .collect();
+    Tensor::from_data(TensorData::new(values, shape), device)
+}
+
+struct Batch {
+    input: SelectorInput,
+    pool: Tensor<3>,
+}
+
+fn batch(config: &SelectorConfig, b: usize, device: &Device) -> Batch {
+    let h = config.horizon();
+    let image = config.vision.image_size;
+    let d = config.context.backbone.hidden_size;
+    let valid: Vec<bool> = (0..b).flat_map(|row| (0..=h).map(move |n| n <= h - row * 7)).collect();
+    let commands = Commands::from_ids(&[vec![5, 6, 7], vec![8, 9]], 0, device);
+    Batch {
+        input: SelectorInput {
+            images: uniform([b, config.cameras, 3, image, image], 1, device),
+            state: uniform([b, config.context.state_dim], 2, device),
+            commands,
+            anchor: Tensor::zeros([b, d], device),
+            actions: uniform([b, h, config.scorer.action_dim], 3, device),
+            valid: Tensor::<2, Bool>::from_data(TensorData::new(valid, [b, h + 1]), device),
+        },
+        pool: uniform([b, 3, d], 4, device),
+    }
+}
+
+#[test]
+fn scores_stop_and_every_prefix() {
+    let device = Device::flex();
+    let config = preset().selector_config();
+    let selector = config.init(&device);
+    let mut batch = batch(&config, 2, &device);
+    batch.input.anchor = selector.anchor(batch.pool, &[3, 1]);
+    let valid = batch.input.valid.clone();
+    let out = selector.forward(batch.input);
+    assert_eq!(out.scores.dims(), [2, config.horizon() + 1]);
+    assert_eq!(out.coordinates.dims(), [2, config.cameras, config.pruning.tokens, 2]);
+    let decisions = decide_batch(&out.scores, &valid);
+    assert_eq!(decisions.len(), 2);
+}
+
+fn context_hidden(selector: &Selector, config: &SelectorConfig, device: &Device) -> Tensor<2> {
+    let batch = batch(config, 2, device);
+    let visual =
+        uniform([2, config.cameras * config.pruning.tokens, config.context.backbone.hidden_size], 9, device);
+    selector.context.forward(visual, batch.input.state, &batch.input.commands)
+}
+
+#[test]
+fn lora_starts_as_the_identity_and_merges_back() {
+    let device = Device::flex().autodiff();
+    let config = preset().selector_config();
+    let selector = config.init(&device);
+    let frozen = context_hidden(&selector, &config, &device);
+    let adapted = selector.with_lora(&LoraConfig::new());
+    let with_adapters = context_hidden(&adapted, &config, &device);
+    let diff = (frozen - with_adapters.clone()).abs().max().into_scalar::<f32>();
+    assert!(diff < 1e-6, "fresh LoRA changed m_t by {diff}");
+    let merged = context_hidden(&adapted.materialize(), &config, &device);
+    let diff = (merged - with_adapters).abs().max().into_scalar::<f32>();
+    assert!(diff < 1e-5, "merging LoRA changed m_t by {diff}");
+}
+
+/// Collects which float parameters got a gradient, by module path.
+struct GradientReport<'a> {
+    grads: &'a burn::tensor::Gradients,
+    path: Vec<String>,
+    with: Vec<String>,
+    without: Vec<String>,
+}
+
+impl ModuleVisitor for GradientReport<'_> {
+    fn enter_module(&mut self, name: &str, _container: &str) {
+        self.path.push(name.to_owned());
+    }
+    fn exit_module(&mut self, _name: &str, _container: &str) {
+        self.path.pop();
+    }
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let path = self.path.join(".");
+        let has = param.val().grad(self.grads).is_some_and(|g| g.abs().sum().into_scalar::<f32>() > 0.0);
+        if has { self.with.push(path) } else { self.without.push(path) }
+    }
+}
+
+#[test]
+fn selector_mode_trains_only_lora_and_heads() {
+    let device = Device::flex().autodiff();
+    let config = preset().selector_config();
+    let selector = config.init(&device).with_lora(&LoraConfig::new());
+    let mut batch = batch(&config, 2, &device);
+    batch.input.anchor = selector.anchor(batch.pool.clone(), &[3, 2]);
+    let out = selector.forward(batch.input);
+    let grads = out.scores.sum().backward();
+    let mut report =
+        GradientReport { grads: &grads, path: Vec::new(), with: Vec::new(), without: Vec::new() };
+    selector.visit(&mut report);
+    let frozen_got_gradient: Vec<_> = report
+        .with
+        .iter()
+        .filter(|p| p.starts_with("vision") || (p.starts_with("context.backbone") && !p.contains("lora")))
+        .collect();
+    assert!(frozen_got_gradient.is_empty(), "frozen parameters received gradients: {frozen_got_gradient:?}");
+    for part in ["anchor.", "pruning.coord_mlp", "pruning.w_v", "scorer.", "context.state_mlp", "lora"] {
+        assert!(
+            report.with.iter().any(|p| p.starts_with(part) || p.contains(part)),
+            "no gradient reached {part}: {:?}",
+            report.with
+        );
+    }
+}
+
+/// Shifts every trainable parameter, as training would.
+struct Perturb {
+    path: Vec<String>,
+}
+
+impl ModuleMapper for Perturb {
+    fn enter_module(&mut self, name: &str, _container: &str) {
+        self.path.push(name.to_owned());
+    }
+    fn exit_module(&mut self, _name: &str, _container: &str) {
+        self.path.pop();
+    }
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        if is_trainable(&self.path.join(".")) { param.map(|t| t.clone() + t.cos() * 0.05) } else { param }
+    }
+}
+
+#[test]
+fn trainable_weights_round_trip() {
+    let device = Device::flex();
+    let config = preset().selector_config();
+    let base = config.init(&device);
+    let trained = base.clone().with_lora(&LoraConfig::new()).map(&mut Perturb { path: Vec::new() });
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("selector.safetensors");
+    save_trainable(&trained, &file).unwrap();
+
+    // Same frozen weights, fresh heads and adapters: only the file can make it agree.
+    let mut fresh =
+        Selector { anchor: config.anchor.init(&device), scorer: config.scorer.init(&device), ..base }
+            .with_lora(&LoraConfig::new());
+    let scores = |selector: &Selector| selector.forward(batch(&config, 2, &device).input).scores;
+    let before = (scores(&trained) - scores(&fresh)).abs().max().into_scalar::<f32>();
+    assert!(before > 1e-3, "the copies must differ before loading");
+    let report = load_trainable(&mut fresh, &file).unwrap();
+    assert!(report.applied.iter().any(|p| p.ends_with(".lora.b")), "LoRA factors are part of the file");
+    assert!(report.applied.iter().all(|p| is_trainable(p)), "frozen weights are not");
+    let after = (scores(&trained) - scores(&fresh)).abs().max().into_scalar::<f32>();
+    assert!(after < 1e-6, "reloaded selector differs by {after}");
+}
