@@ -14,9 +14,11 @@ use std::ops::Range;
 use burn::config::Config;
 use burn::module::Module;
 use burn::nn::{Embedding, EmbeddingConfig, Linear, LinearConfig};
-use burn::tensor::{Bool, Device, Int, Tensor};
+use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 
-use crate::layers::{GeGlu, GeGluConfig, GemmaRmsNorm, GemmaRmsNormConfig, Rope, scaled_dot_product};
+use crate::layers::{
+    GeGlu, GeGluConfig, GemmaRmsNorm, GemmaRmsNormConfig, Rope, prefix_lm_mask, scaled_dot_product,
+};
 
 /// Configuration of the Gemma decoder. Defaults are Gemma-2B as used by PaliGemma and π0.5.
 #[derive(Config, Debug, PartialEq)]
@@ -232,6 +234,29 @@ pub struct Backbone {
     pub rope_theta: f64,
 }
 
+/// How [`Backbone::generate_greedy`] runs.
+#[derive(Clone, Debug)]
+pub struct GenerationOptions {
+    /// Rotary position of the first prompt token (PaliGemma: 1, Gemma: 0).
+    pub first_position: usize,
+    /// Whether the prompt is a bidirectional prefix (PaliGemma) or causal (Gemma).
+    pub bidirectional_prompt: bool,
+    /// Stop after this token (it is included in the output).
+    pub eos: Option<u32>,
+    /// Most tokens to generate.
+    pub max_tokens: usize,
+}
+
+/// Generated tokens and the state the anchor is made from.
+#[derive(Clone, Debug)]
+pub struct Generation {
+    /// Generated ids, ending with the end-of-sequence id unless the length cap hit.
+    pub tokens: Vec<u32>,
+    /// Input of the last layer (output of the penultimate) at the last generated
+    /// token, with the prompt and the whole generation in view: `[1, d]`.
+    pub penultimate: Tensor<2>,
+}
+
 /// What a forward pass returns.
 #[derive(Debug)]
 pub struct BackboneOutput {
@@ -362,6 +387,38 @@ impl Backbone {
         BackboneOutput { hidden_states, last: x }
     }
 
+    /// Greedy decoding with a KV cache after an already-embedded prompt `[1, p, d]`.
+    ///
+    /// Every generated token is fed back once more, the last one too: its state at
+    /// the input of the last layer, with the whole generation in view, is returned
+    /// as [`Generation::penultimate`].
+    pub fn generate_greedy(&self, prompt: Tensor<3>, options: &GenerationOptions) -> Generation {
+        assert_eq!(prompt.dims()[0], 1, "generation runs one sequence at a time");
+        assert!(options.max_tokens > 0, "at least one token must be generated");
+        assert!(self.layers.len() >= 2, "the penultimate layer needs at least two layers");
+        let device = prompt.device();
+        let p = prompt.dims()[1];
+        let blocked = (!options.bidirectional_prompt).then(|| prefix_lm_mask(&[0], &[p], p, &device));
+        let mut cache = KvCache::default();
+        let mut position = options.first_position;
+        let out = self.forward_cached(prompt, position, blocked, &mut cache);
+        position += p;
+        let mut logits = self.logits(out.last.narrow(1, p - 1, 1)); // [1, 1, vocab]
+        let mut tokens = Vec::new();
+        loop {
+            let next = argmax(&logits);
+            tokens.push(next);
+            let ids = Tensor::<2, Int>::from_data(TensorData::new(vec![i64::from(next)], [1, 1]), &device);
+            let out = self.forward_cached(self.embed(ids), position, None, &mut cache);
+            position += 1;
+            if Some(next) == options.eos || tokens.len() == options.max_tokens {
+                let penultimate = out.hidden_states[self.layers.len() - 1].clone().reshape([1, self.width()]);
+                return Generation { tokens, penultimate };
+            }
+            logits = self.logits(out.last);
+        }
+    }
+
     /// Final norm followed by the tied LM head.
     ///
     /// # Shapes
@@ -373,4 +430,16 @@ impl Backbone {
         let vocab = table.dims()[0];
         normed.reshape([b * s, d]).matmul(table.transpose()).reshape([b, s, vocab])
     }
+}
+
+/// Index of the largest logit (the first one on ties, as `torch.argmax`).
+fn argmax(logits: &Tensor<3>) -> u32 {
+    let values = logits.to_data().convert::<f32>().try_to_vec::<f32>().expect("f32 logits");
+    let mut best = 0;
+    for (i, &v) in values.iter().enumerate() {
+        if v > values[best] {
+            best = i;
+        }
+    }
+    best as u32
 }

@@ -33,7 +33,9 @@ pub enum ModelError {
         message: String,
     },
     /// A checkpoint tensor has a different shape than the module expects.
-    #[error("{path}: tensor `{key}` has shape {found:?}, the model expects {expected:?}")]
+    #[error(
+        "{path}: tensor `{key}` has shape {found:?}, the model expects {expected:?} (linear weights as [in, out])"
+    )]
     Shape {
         /// The checkpoint.
         path: PathBuf,

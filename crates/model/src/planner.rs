@@ -13,9 +13,9 @@
 use burn::config::Config;
 use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
-use burn::tensor::{Device, Int, Tensor, TensorData};
+use burn::tensor::{Device, Int, Tensor};
 
-use crate::backbone::{Backbone, BackboneConfig, BackboneInput, KvCache};
+use crate::backbone::{Backbone, BackboneConfig, BackboneInput, Generation, GenerationOptions};
 use crate::layers::prefix_lm_mask;
 use crate::vision::{Vision, VisionConfig};
 
@@ -68,16 +68,6 @@ pub struct Planner {
     pub language_model: Backbone,
 }
 
-/// A generated command.
-#[derive(Clone, Debug)]
-pub struct Generation {
-    /// Generated token ids, ending with the end-of-sequence id unless the length cap hit.
-    pub tokens: Vec<u32>,
-    /// Penultimate-layer state (the input of the last layer) at the last generated
-    /// token, with the prompt and the whole command in view: `[1, d]`.
-    pub anchor_source: Tensor<2>,
-}
-
 impl Planner {
     /// Image tokens in the backbone's input space.
     ///
@@ -127,7 +117,8 @@ impl Planner {
         self.language_model.logits(out.last.narrow(1, p - 1, l))
     }
 
-    /// Greedy generation with a KV cache, one observation.
+    /// Greedy generation of the next command with a KV cache, one observation; the
+    /// prompt is a bidirectional prefix and positions count from 1, as PaliGemma.
     ///
     /// # Shapes
     /// - `pixels`: `[1, c, 3, image, image]`; `prompt`: `[1, s]`
@@ -138,53 +129,12 @@ impl Planner {
         eos: u32,
         max_tokens: usize,
     ) -> Generation {
-        let embeds = self.prompt_embeddings(pixels, prompt);
-        self.generate_from(embeds, eos, max_tokens)
+        let options = GenerationOptions {
+            first_position: FIRST_POSITION,
+            bidirectional_prompt: true,
+            eos: Some(eos),
+            max_tokens,
+        };
+        self.language_model.generate_greedy(self.prompt_embeddings(pixels, prompt), &options)
     }
-
-    /// Greedy generation after already-embedded prompt `[1, p, d]`.
-    pub fn generate_from(&self, prompt: Tensor<3>, eos: u32, max_tokens: usize) -> Generation {
-        assert_eq!(prompt.dims()[0], 1, "generation runs one observation at a time");
-        assert!(max_tokens > 0, "at least one token must be generated");
-        let device = prompt.device();
-        let penultimate = self.language_model.layers.len() - 1;
-        let mut cache = KvCache::default();
-        let mut position = FIRST_POSITION;
-        let p = prompt.dims()[1];
-        let out = self.language_model.forward_cached(prompt, position, None, &mut cache);
-        position += p;
-        let mut logits = self.language_model.logits(out.last.narrow(1, p - 1, 1)); // [1, 1, vocab]
-        let mut tokens = Vec::new();
-        loop {
-            let next = argmax_last(&logits);
-            tokens.push(next);
-            // Feed the token even when it ends the command: its state, seeing the whole
-            // command, is the anchor source.
-            let ids = Tensor::<2, Int>::from_data(TensorData::new(vec![next as i64], [1, 1]), &device);
-            let out = self.language_model.forward_cached(
-                self.language_model.embed(ids),
-                position,
-                None,
-                &mut cache,
-            );
-            position += 1;
-            if next == eos || tokens.len() == max_tokens {
-                let anchor_source =
-                    out.hidden_states[penultimate].clone().reshape([1, self.language_model.width()]);
-                return Generation { tokens, anchor_source };
-            }
-            logits = self.language_model.logits(out.last);
-        }
-    }
-}
-
-fn argmax_last(logits: &Tensor<3>) -> u32 {
-    let values = logits.to_data().convert::<f32>().try_to_vec::<f32>().expect("f32 logits");
-    let mut best = 0;
-    for (i, &v) in values.iter().enumerate() {
-        if v > values[best] {
-            best = i;
-        }
-    }
-    best as u32
 }

@@ -110,8 +110,7 @@ pub fn load_part<M: ModuleSnapshot>(
     if !path.is_file() {
         return Err(ModelError::io(path, std::io::Error::from(std::io::ErrorKind::NotFound)));
     }
-    let mut probe = SafetensorsStore::from_file(path);
-    let keys = probe.keys().map_err(|e| checkpoint_error(path, e))?;
+    let keys = checkpoint_keys(path)?;
     let prefix = find_prefix(part, &keys).ok_or_else(|| {
         checkpoint_error(
             path,
@@ -122,9 +121,13 @@ pub fn load_part<M: ModuleSnapshot>(
     let mut store = SafetensorsStore::from_file(path)
         .with_from_adapter(PyTorchToBurnAdapter)
         .allow_partial(true)
-        .validate(true);
+        // Errors are collected in the result and reported below, key by key.
+        .validate(false);
     if !prefix.is_empty() {
-        store = store.with_key_remapping(format!("^{}", prefix.replace('.', r"\.")), "");
+        store = store.with_key_remapping(format!("^{}", escape(prefix)), "");
+    }
+    if let Some(head) = tied_head_fallback(part, prefix, &keys) {
+        store = store.with_key_remapping(format!("^{}$", escape(head)), "embed_tokens.weight");
     }
     let result = module.load_from(&mut store).map_err(|e| checkpoint_error(path, e))?;
     if let Some(error) = result.errors.first() {
@@ -155,6 +158,28 @@ pub fn load_part<M: ModuleSnapshot>(
     Ok(LoadReport { path: path.to_owned(), prefix: prefix.to_owned(), applied: result.applied, unused })
 }
 
+fn escape(key: &str) -> String {
+    key.replace('.', r"\.")
+}
+
+/// The keys of a safetensors file.
+pub fn checkpoint_keys(path: &Path) -> Result<Vec<String>, ModelError> {
+    if !path.is_file() {
+        return Err(ModelError::io(path, std::io::Error::from(std::io::ErrorKind::NotFound)));
+    }
+    SafetensorsStore::from_file(path).keys().map_err(|e| checkpoint_error(path, e))
+}
+
+/// Some π0.5 exports keep the tied table only as `lm_head.weight`; the embedding is
+/// then read from there.
+fn tied_head_fallback<'k>(part: Part, prefix: &str, keys: &'k [String]) -> Option<&'k str> {
+    let embedding = format!("{prefix}embed_tokens.weight");
+    if part != Part::Backbone || keys.contains(&embedding) {
+        return None;
+    }
+    keys.iter().map(String::as_str).filter(|k| k.ends_with("lm_head.weight")).min_by_key(|k| k.len())
+}
+
 /// Loads the SigLIP tower.
 pub fn load_vision(vision: &mut Vision, path: &Path) -> Result<LoadReport, ModelError> {
     load_part(vision, Part::Vision, path)
@@ -170,13 +195,28 @@ pub fn load_projector(projector: &mut Projector, path: &Path) -> Result<LoadRepo
     load_part(projector, Part::Projector, path)
 }
 
+/// What loading a whole planner used.
+#[derive(Clone, Debug)]
+pub struct PlannerLoadReport {
+    /// Vision tower, projector and backbone, in that order.
+    pub parts: [LoadReport; 3],
+    /// Checkpoint keys outside every part's prefix (e.g. π0.5's action expert, a tied
+    /// `lm_head.weight`), left untouched.
+    pub unclaimed: Vec<String>,
+}
+
 /// Loads a whole planner from a PaliGemma or π0.5 checkpoint.
-pub fn load_planner(planner: &mut Planner, path: &Path) -> Result<[LoadReport; 3], ModelError> {
-    Ok([
+pub fn load_planner(planner: &mut Planner, path: &Path) -> Result<PlannerLoadReport, ModelError> {
+    let parts = [
         load_vision(&mut planner.vision_tower, path)?,
         load_projector(&mut planner.multi_modal_projector, path)?,
         load_backbone(&mut planner.language_model, path)?,
-    ])
+    ];
+    let unclaimed = checkpoint_keys(path)?
+        .into_iter()
+        .filter(|key| !parts.iter().any(|part| !part.prefix.is_empty() && key.starts_with(&part.prefix)))
+        .collect();
+    Ok(PlannerLoadReport { parts, unclaimed })
 }
 
 /// The dtype of the module's first float parameter (the run's float type), if any.
@@ -231,8 +271,10 @@ pub fn load_trainable(selector: &mut Selector, path: &Path) -> Result<LoadReport
     if !path.is_file() {
         return Err(ModelError::io(path, std::io::Error::from(std::io::ErrorKind::NotFound)));
     }
-    let mut store =
-        SafetensorsStore::from_file(path).with_predicate(trainable_filter).allow_partial(true).validate(true);
+    let mut store = SafetensorsStore::from_file(path)
+        .with_predicate(trainable_filter)
+        .allow_partial(true)
+        .validate(false);
     let result = selector.load_from(&mut store).map_err(|e| checkpoint_error(path, e))?;
     if let Some(error) = result.errors.first() {
         return Err(checkpoint_error(path, error));
