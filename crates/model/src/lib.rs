@@ -30,4 +30,6 @@ pub(crate) mod testing;
 
 pub use error::ModelError;
 pub use preset::ModelPreset;
-pub use selector::{Decision, Selector, SelectorConfig, SelectorInput, SelectorOutput, decide, decide_batch};
+pub use selector::{
+    AnchorCache, Decision, Selector, SelectorConfig, SelectorInput, SelectorOutput, decide, decide_batch,
+};

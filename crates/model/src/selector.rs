@@ -158,6 +158,43 @@ impl Selector {
     }
 }
 
+/// The anchor history of one episode: raw anchors of the subtasks so far and the
+/// fused anchor of the current one, computed once when the subtask starts and
+/// reused by every decision until STOP.
+#[derive(Clone, Debug, Default)]
+pub struct AnchorCache {
+    raw: Vec<Tensor<2>>,
+    current: Option<Tensor<2>>,
+}
+
+impl AnchorCache {
+    /// Starts subtask `k = len + 1` from the planner's penultimate state `[1, d]` at
+    /// its last command token, returning (and caching) `α_k` `[1, d]`.
+    pub fn begin_subtask(&mut self, selector: &Selector, planner_state: Tensor<2>) -> Tensor<2> {
+        self.raw.push(selector.anchor.raw(planner_state));
+        let pool =
+            Tensor::stack::<3>(self.raw.clone(), 1).reshape([1, self.raw.len(), self.raw[0].dims()[1]]);
+        let fused = selector.anchor.fuse(pool, &[self.raw.len()]);
+        self.current = Some(fused.clone());
+        fused
+    }
+
+    /// `α_k` of the current subtask, if one has begun.
+    pub fn current(&self) -> Option<&Tensor<2>> {
+        self.current.as_ref()
+    }
+
+    /// Subtasks begun so far.
+    pub fn len(&self) -> usize {
+        self.raw.len()
+    }
+
+    /// Whether no subtask has begun.
+    pub fn is_empty(&self) -> bool {
+        self.raw.is_empty()
+    }
+}
+
 /// What the selector chose at one decision.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Decision {

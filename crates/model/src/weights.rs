@@ -291,3 +291,35 @@ pub fn load_trainable(selector: &mut Selector, path: &Path) -> Result<LoadReport
         unused: result.unused,
     })
 }
+
+/// Writes the whole selector with its LoRA adapters merged into the context
+/// layers (`W + α/r · A B`), for deployment without adapter code.
+pub fn export_merged(selector: &Selector, path: &Path) -> Result<(), ModelError> {
+    let merged = selector.clone().materialize();
+    let mut store = SafetensorsStore::from_file(path).overwrite(true);
+    merged.save_into(&mut store).map_err(|e| checkpoint_error(path, e))
+}
+
+/// Reads a file written by [`export_merged`] into a selector without adapters.
+pub fn load_merged(selector: &mut Selector, path: &Path) -> Result<LoadReport, ModelError> {
+    if !path.is_file() {
+        return Err(ModelError::io(path, std::io::Error::from(std::io::ErrorKind::NotFound)));
+    }
+    let mut store = SafetensorsStore::from_file(path).validate(false);
+    let result = selector.load_from(&mut store).map_err(|e| checkpoint_error(path, e))?;
+    if let Some(error) = result.errors.first() {
+        return Err(checkpoint_error(path, error));
+    }
+    if !result.missing.is_empty() {
+        return Err(ModelError::Missing {
+            path: path.to_owned(),
+            missing: result.missing.into_iter().map(|(k, _)| k).collect(),
+        });
+    }
+    Ok(LoadReport {
+        path: path.to_owned(),
+        prefix: String::new(),
+        applied: result.applied,
+        unused: result.unused,
+    })
+}

@@ -251,3 +251,36 @@ fn shape_mismatches_and_wrong_files_are_named() {
     let error = load_backbone(&mut gemma, &golden("absent.safetensors")).unwrap_err().to_string();
     assert!(error.contains("absent.safetensors"), "{error}");
 }
+
+#[test]
+fn half_precision_checkpoints_load_into_the_run_dtype() {
+    // bf16 by truncating each f32 to its upper 16 bits, as a bf16 export stores it.
+    let bytes = std::fs::read(golden("siglip.safetensors")).unwrap();
+    let tensors = SafeTensors::deserialize(&bytes).unwrap();
+    let halves: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
+        .tensors()
+        .into_iter()
+        .map(|(name, view)| {
+            let data = view.data().chunks_exact(4).flat_map(|b| [b[2], b[3]]).collect();
+            (name, view.shape().to_vec(), data)
+        })
+        .collect();
+    let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = halves
+        .iter()
+        .map(|(name, shape, data)| {
+            (name.clone(), safetensors::tensor::TensorView::new(Dtype::BF16, shape.clone(), data).unwrap())
+        })
+        .collect();
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("siglip-bf16.safetensors");
+    safetensors::serialize_to_file(views, None, &file).unwrap();
+
+    let device = Device::flex();
+    let mut vision = siglip_config().init(&device);
+    load_vision(&mut vision, &file).unwrap();
+    assert_eq!(vision.post_layernorm.gamma.val().dtype(), burn::tensor::DType::F32);
+    let io = Golden::open("siglip_io.safetensors");
+    let tokens = vision.forward(io.float(&"pixel_values", &device));
+    let diff = (tokens - io.float::<3>("last_hidden_state", &device)).abs().max().into_scalar::<f32>();
+    assert!(diff < 0.2, "bf16 weights drift too far: {diff}");
+}

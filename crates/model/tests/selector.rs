@@ -8,7 +8,7 @@ use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::tensor::{Bool, Device, Tensor, TensorData};
 use sparkvla_model::context::Commands;
 use sparkvla_model::selector::LoraConfig;
-use sparkvla_model::weights::{is_trainable, load_trainable, save_trainable};
+use sparkvla_model::weights::{export_merged, is_trainable, load_merged, load_trainable, save_trainable};
 use sparkvla_model::{ModelPreset, Selector, SelectorConfig, SelectorInput, decide_batch};
 
 fn preset() -> ModelPreset {
@@ -176,4 +176,43 @@ fn trainable_weights_round_trip() {
     assert!(report.applied.iter().all(|p| is_trainable(p)), "frozen weights are not");
     let after = (scores(&trained) - scores(&fresh)).abs().max().into_scalar::<f32>();
     assert!(after < 1e-6, "reloaded selector differs by {after}");
+}
+
+#[test]
+fn the_anchor_cache_fuses_the_history_once_per_subtask() {
+    let device = Device::flex();
+    let config = preset().selector_config();
+    let selector = config.init(&device);
+    let d = config.context.backbone.hidden_size;
+    let states: Vec<Tensor<2>> = (0..3).map(|k| uniform([1, d], 30 + k, &device)).collect();
+    let mut cache = sparkvla_model::AnchorCache::default();
+    assert!(cache.current().is_none());
+    let mut fused = Vec::new();
+    for state in &states {
+        fused.push(cache.begin_subtask(&selector, state.clone()));
+    }
+    assert_eq!(cache.len(), 3);
+    let pool = Tensor::cat(states.iter().map(|s| s.clone().reshape([1, 1, d])).collect(), 1);
+    let batched = selector.anchor(pool, &[3]);
+    let diff = (batched - fused[2].clone()).abs().max().into_scalar::<f32>();
+    assert!(diff < 1e-5, "cached α_3 differs from the batched one by {diff}");
+    let diff = (cache.current().unwrap().clone() - fused[2].clone()).abs().max().into_scalar::<f32>();
+    assert_eq!(diff, 0.0);
+}
+
+#[test]
+fn merged_export_needs_no_adapters() {
+    let device = Device::flex();
+    let config = preset().selector_config();
+    let trained = config.init(&device).with_lora(&LoraConfig::new()).map(&mut Perturb { path: Vec::new() });
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("merged.safetensors");
+    export_merged(&trained, &file).unwrap();
+    let keys = sparkvla_model::weights::checkpoint_keys(&file).unwrap();
+    assert!(keys.iter().all(|k| !k.contains("lora")), "merged export still holds adapters");
+    let mut plain = config.init(&device);
+    load_merged(&mut plain, &file).unwrap();
+    let scores = |selector: &Selector| selector.forward(batch(&config, 2, &device).input).scores;
+    let diff = (scores(&trained) - scores(&plain)).abs().max().into_scalar::<f32>();
+    assert!(diff < 1e-4, "merged selector differs by {diff}");
 }
