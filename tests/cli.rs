@@ -253,3 +253,39 @@ fn dataset_stats_recomputes_only_when_asked() {
     assert_eq!(recomputed["action"]["q99"], original["action"]["q99"]);
     assert_eq!(recomputed["observation.state"]["count"], original["observation.state"]["count"]);
 }
+
+#[test]
+fn model_benches_run_on_the_mini_preset() {
+    let scorer = ok(&[
+        "bench",
+        "scorer",
+        "--preset",
+        "mini",
+        "--batch",
+        "2",
+        "--steps",
+        "1",
+        "--warmup",
+        "0",
+        "--no-reference",
+    ]);
+    assert!(scorer.contains("samples/s") && scorer.contains("53 tokens per decision"), "{scorer}");
+    let selector =
+        ok(&["bench", "selector", "--preset", "mini", "--batch", "2", "--steps", "1", "--decisions", "2"]);
+    assert!(selector.contains("training step") && selector.contains("one decision"), "{selector}");
+}
+
+#[test]
+fn an_unbuilt_device_or_a_bad_preset_is_a_one_line_error() {
+    if !cfg!(feature = "cuda") {
+        let error = fails(&["bench", "scorer", "--preset", "mini", "--device", "cuda:0", "--no-reference"]);
+        assert!(error.contains("--features cuda"), "{error}");
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let preset = dir.path().join("preset.toml");
+    let mini =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/mini.toml")).unwrap();
+    std::fs::write(&preset, mini.replace("num_layers = 2", "num_layer = 2")).unwrap();
+    let error = fails(&["bench", "scorer", "--preset", preset.to_str().unwrap(), "--no-reference"]);
+    assert!(error.contains("model.scorer.num_layer") && error.contains("model.scorer.num_layers"), "{error}");
+}

@@ -112,18 +112,41 @@ impl ModelPreset {
     pub fn from_toml_str(text: &str, path: &Path) -> Result<Self, ModelError> {
         let config_error = |message: String| ModelError::Config { path: path.to_owned(), message };
         let file: PresetFile = toml::from_str(text).map_err(|e| config_error(e.message().to_owned()))?;
-        let preset: Self = file
-            .model
-            .clone()
-            .try_into()
-            .map_err(|e: toml::de::Error| config_error(format!("[model]: {}", e.message())))?;
-        let known = toml::Value::try_from(&preset).expect("a preset serialises");
-        if let Some((key, nearest)) = unknown_key(&file.model, &known, "model") {
+        // Key names are checked against the schema first, so a misspelt key is reported
+        // as itself rather than as the required key it failed to provide.
+        let schema = toml::Value::try_from(Self::paper()).expect("a preset serialises");
+        if let Some((key, nearest)) = unknown_key(&file.model, &schema, "model") {
             let hint = nearest.map(|n| format!("; did you mean `{n}`?")).unwrap_or_default();
             return Err(config_error(format!("unknown key `{key}`{hint}")));
         }
+        if let Some((key, _)) = unknown_key(&schema, &file.model, "model") {
+            return Err(config_error(format!("missing key `{key}`")));
+        }
+        let preset: Self = file
+            .model
+            .try_into()
+            .map_err(|e: toml::de::Error| config_error(format!("[model]: {}", e.message())))?;
         preset.validate(path)?;
         Ok(preset)
+    }
+
+    /// The paper's preset (supplement Table 5), as `configs/paper.toml` writes it.
+    pub fn paper() -> Self {
+        Self {
+            name: "paper".into(),
+            horizon: 50,
+            action_dim: 7,
+            state_dim: 8,
+            cameras: 2,
+            context_layers: 8,
+            vision: VisionConfig::new(),
+            backbone: BackboneConfig::new(),
+            anchor: AnchorPreset { d_hidden: 2048, num_heads: 8 },
+            pruning: PruningPreset { tokens: 32, queries: 4, width: 512, num_heads: 8 },
+            scorer: ScorerPreset { d_model: 1024, num_layers: 2, num_heads: 8, d_ff: 4096 },
+            lora: LoraConfig::new(),
+            planner: PlannerPreset { max_command_tokens: 32, state_bins: 256 },
+        }
     }
 
     fn validate(&self, path: &Path) -> Result<(), ModelError> {

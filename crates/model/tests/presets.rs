@@ -35,6 +35,11 @@ fn paper_preset_has_table_5_sizes() {
 }
 
 #[test]
+fn the_paper_file_is_the_paper_preset() {
+    assert_eq!(ModelPreset::from_file(&preset_path("paper")).unwrap(), ModelPreset::paper());
+}
+
+#[test]
 fn mini_preset_builds_the_same_graph_small() {
     let preset = ModelPreset::from_file(&preset_path("mini")).unwrap();
     let config = preset.selector_config();
@@ -55,6 +60,13 @@ fn unknown_keys_are_rejected_with_the_nearest_name() {
         std::fs::read_to_string(preset_path("mini")).unwrap().replace("d_ff = 256", "d_ff = 256\nd_fff = 3");
     let message = parse(&text).unwrap_err().to_string();
     assert!(message.contains("model.scorer.d_fff") && message.contains("model.scorer.d_ff"), "{message}");
+    let text =
+        std::fs::read_to_string(preset_path("mini")).unwrap().replace("num_layers = 2", "num_layer = 2");
+    let message = parse(&text).unwrap_err().to_string();
+    assert!(
+        message.contains("unknown key `model.scorer.num_layer`; did you mean `model.scorer.num_layers`"),
+        "{message}"
+    );
 }
 
 #[test]
@@ -70,5 +82,8 @@ fn inconsistent_values_name_the_field() {
     assert!(message.contains("model.vision.image_size"), "{message}");
     let text = std::fs::read_to_string(preset_path("mini")).unwrap().replace("horizon = 50\n", "");
     let message = parse(&text).unwrap_err().to_string();
-    assert!(message.contains("horizon"), "{message}");
+    assert!(message.contains("missing key `model.horizon`"), "{message}");
+    let text = std::fs::read_to_string(preset_path("mini")).unwrap().replace("rank = 4", "rank = \"four\"");
+    let message = parse(&text).unwrap_err().to_string();
+    assert!(message.contains("edited.toml") && message.contains("invalid type"), "{message}");
 }
