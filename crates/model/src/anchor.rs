@@ -12,7 +12,7 @@ use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 
-use crate::layers::{GeluMlp, GeluMlpConfig, blocked_keys, scaled_dot_product};
+use crate::layers::{GeluMlp, GeluMlpConfig, blocked_keys, merge_heads, scaled_dot_product, split_heads};
 
 /// Configuration of [`Anchor`].
 #[derive(Config, Debug, PartialEq)]
@@ -92,13 +92,12 @@ impl Anchor {
         let current = pool.clone().gather(1, last.reshape([b, 1, 1]).expand([b, 1, d])); // [b, 1, d]
         let heads = self.num_heads;
         let head_dim = d / heads;
-        let split = |t: Tensor<3>, s: usize| t.reshape([b, s, heads, head_dim]).swap_dims(1, 2);
-        let q = split(self.q_proj.forward(current), 1); // [b, heads, 1, head_dim]
-        let keys = split(self.k_proj.forward(pool.clone()), k); // [b, heads, k, head_dim]
-        let values = split(self.v_proj.forward(pool), k);
+        let q = split_heads(self.q_proj.forward(current), heads); // [b, heads, 1, head_dim]
+        let keys = split_heads(self.k_proj.forward(pool.clone()), heads); // [b, heads, k, head_dim]
+        let values = split_heads(self.v_proj.forward(pool), heads);
         let attended =
             scaled_dot_product(q, keys, values, Some(blocked_keys(valid, 1)), (head_dim as f64).powf(-0.5));
-        self.out_proj.forward(attended.swap_dims(1, 2).reshape([b, d])) // [b, d]
+        self.out_proj.forward(merge_heads(attended)).reshape([b, d])
     }
 }
 

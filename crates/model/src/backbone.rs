@@ -17,7 +17,8 @@ use burn::nn::{Embedding, EmbeddingConfig, Linear, LinearConfig};
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 
 use crate::layers::{
-    GeGlu, GeGluConfig, GemmaRmsNorm, GemmaRmsNormConfig, Rope, prefix_lm_mask, scaled_dot_product,
+    GeGlu, GeGluConfig, GemmaRmsNorm, GemmaRmsNormConfig, Rope, merge_heads, prefix_lm_mask,
+    scaled_dot_product, split_heads,
 };
 
 /// Configuration of the Gemma decoder. Defaults are Gemma-2B as used by PaliGemma and π0.5.
@@ -180,11 +181,9 @@ impl DecoderAttention {
         context: &LayerContext,
         cache: Option<&mut Option<LayerCache>>,
     ) -> Tensor<3> {
-        let [b, s, _] = x.dims();
-        let split = |t: Tensor<3>, heads: usize| t.reshape([b, s, heads, self.head_dim]).swap_dims(1, 2);
-        let q = split(self.q_proj.forward(x.clone()), self.num_heads); // [b, h, s, hd]
-        let k = split(self.k_proj.forward(x.clone()), self.num_kv_heads); // [b, kv, s, hd]
-        let v = split(self.v_proj.forward(x), self.num_kv_heads);
+        let q = split_heads(self.q_proj.forward(x.clone()), self.num_heads); // [b, h, s, hd]
+        let k = split_heads(self.k_proj.forward(x.clone()), self.num_kv_heads); // [b, kv, s, hd]
+        let v = split_heads(self.v_proj.forward(x), self.num_kv_heads);
         let q = Rope::apply(q, &context.cos, &context.sin);
         let mut k = Rope::apply(k, &context.cos, &context.sin);
         let mut v = v;
@@ -197,7 +196,7 @@ impl DecoderAttention {
         }
         let scale = (self.head_dim as f64).powf(-0.5);
         let out = scaled_dot_product(q, k, v, context.blocked.clone(), scale); // [b, h, s, hd]
-        self.o_proj.forward(out.swap_dims(1, 2).reshape([b, s, self.num_heads * self.head_dim]))
+        self.o_proj.forward(merge_heads(out))
     }
 }
 

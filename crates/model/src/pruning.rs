@@ -16,7 +16,7 @@ use burn::tensor::activation::sigmoid;
 use burn::tensor::ops::{GridSampleOptions, GridSamplePaddingMode, InterpolateMode};
 use burn::tensor::{Device, Tensor};
 
-use crate::layers::{GeluMlp, GeluMlpConfig, scaled_dot_product};
+use crate::layers::{GeluMlp, GeluMlpConfig, merge_heads, scaled_dot_product, split_heads};
 
 /// Configuration of [`Pruning`].
 #[derive(Config, Debug, PartialEq)]
@@ -112,12 +112,11 @@ impl Pruning {
             self.queries.val().unsqueeze::<3>() + self.anchor_proj.forward(anchor).unsqueeze_dim(1); // [b, q, w]
         let conditioned = conditioned.unsqueeze_dim::<4>(1).expand([b, c, q, w]).reshape([b * c, q, w]);
         let visual = visual.reshape([b * c, n, d_v]);
-        let split = |t: Tensor<3>, s: usize| t.reshape([b * c, s, heads, head_dim]).swap_dims(1, 2);
-        let queries = split(self.q_proj.forward(conditioned), q); // [b·c, heads, q, head_dim]
-        let keys = split(self.k_proj.forward(visual.clone()), n); // [b·c, heads, n, head_dim]
-        let values = split(self.v_proj.forward(visual), n);
+        let queries = split_heads(self.q_proj.forward(conditioned), heads); // [b·c, heads, q, head_dim]
+        let keys = split_heads(self.k_proj.forward(visual.clone()), heads); // [b·c, heads, n, head_dim]
+        let values = split_heads(self.v_proj.forward(visual), heads);
         let summary = scaled_dot_product(queries, keys, values, None, (head_dim as f64).powf(-0.5));
-        let summary = self.out_proj.forward(summary.swap_dims(1, 2).reshape([b * c, q, w])); // [b·c, q, w]
+        let summary = self.out_proj.forward(merge_heads(summary)); // [b·c, q, w]
         let raw = self.coord_mlp.forward(summary.reshape([b * c, q * w])); // [b·c, 2K]
         let kept = raw.dims()[1] / 2;
         sigmoid(raw).reshape([b, c, kept, 2])

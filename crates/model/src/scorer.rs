@@ -17,7 +17,7 @@ use burn::module::{Module, Param};
 use burn::nn::{Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::tensor::{Bool, Device, Tensor};
 
-use crate::layers::{GeluMlp, GeluMlpConfig, blocked_keys, scaled_dot_product};
+use crate::layers::{GeluMlp, GeluMlpConfig, blocked_keys, merge_heads, scaled_dot_product, split_heads};
 
 /// Context tokens in front of the candidates.
 const CONTEXT_TOKENS: usize = 2;
@@ -147,15 +147,14 @@ impl ScorerLayer {
     /// # Shapes
     /// - `x`: `[b, H + 3, d_r]`; `blocked`: `[b, 1, H + 3, H + 3]` → `[b, H + 3, d_r]`
     fn forward(&self, x: Tensor<3>, blocked: &Tensor<4, Bool>) -> Tensor<3> {
-        let [b, s, d_r] = x.dims();
+        let d_r = x.dims()[2];
         let head_dim = d_r / self.num_heads;
         let normed = self.norm1.forward(x.clone());
-        let split = |t: Tensor<3>| t.reshape([b, s, self.num_heads, head_dim]).swap_dims(1, 2);
-        let q = split(self.q_proj.forward(normed.clone())); // [b, heads, H + 3, head_dim]
-        let k = split(self.k_proj.forward(normed.clone()));
-        let v = split(self.v_proj.forward(normed));
+        let q = split_heads(self.q_proj.forward(normed.clone()), self.num_heads); // [b, heads, H + 3, head_dim]
+        let k = split_heads(self.k_proj.forward(normed.clone()), self.num_heads);
+        let v = split_heads(self.v_proj.forward(normed), self.num_heads);
         let attended = scaled_dot_product(q, k, v, Some(blocked.clone()), (head_dim as f64).powf(-0.5));
-        let x = x + self.out_proj.forward(attended.swap_dims(1, 2).reshape([b, s, d_r]));
+        let x = x + self.out_proj.forward(merge_heads(attended));
         x.clone() + self.mlp.forward(self.norm2.forward(x))
     }
 }

@@ -15,7 +15,7 @@ use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{Embedding, EmbeddingConfig, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::tensor::{Device, Tensor};
 
-use crate::layers::{GeluMlp, GeluMlpConfig, scaled_dot_product};
+use crate::layers::{GeluMlp, GeluMlpConfig, merge_heads, scaled_dot_product, split_heads};
 
 /// Configuration of the SigLIP vision tower. Defaults are So400m/14 at 224².
 #[derive(Config, Debug, PartialEq)]
@@ -129,14 +129,13 @@ impl VisionAttention {
     /// # Shapes
     /// - `x`: `[b, n, d_v]` → `[b, n, d_v]`
     fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let [b, n, d] = x.dims();
+        let d = x.dims()[2];
         let head_dim = d / self.num_heads;
-        let split = |t: Tensor<3>| t.reshape([b, n, self.num_heads, head_dim]).swap_dims(1, 2);
-        let q = split(self.q_proj.forward(x.clone())); // [b, heads, n, head_dim]
-        let k = split(self.k_proj.forward(x.clone()));
-        let v = split(self.v_proj.forward(x));
+        let q = split_heads(self.q_proj.forward(x.clone()), self.num_heads); // [b, heads, n, head_dim]
+        let k = split_heads(self.k_proj.forward(x.clone()), self.num_heads);
+        let v = split_heads(self.v_proj.forward(x), self.num_heads);
         let out = scaled_dot_product(q, k, v, None, (head_dim as f64).powf(-0.5));
-        self.out_proj.forward(out.swap_dims(1, 2).reshape([b, n, d]))
+        self.out_proj.forward(merge_heads(out))
     }
 }
 

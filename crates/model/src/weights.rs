@@ -268,19 +268,26 @@ pub fn save_trainable(selector: &Selector, path: &Path) -> Result<(), ModelError
 
 /// Reads weights written by [`save_trainable`]; every trainable tensor must be there.
 pub fn load_trainable(selector: &mut Selector, path: &Path) -> Result<LoadReport, ModelError> {
+    let store = SafetensorsStore::from_file(path).with_predicate(trainable_filter).allow_partial(true);
+    apply_selector(selector, store, path, is_trainable)
+}
+
+/// Applies `store` to `selector`; every module path that `required` selects must be filled.
+fn apply_selector(
+    selector: &mut Selector,
+    store: SafetensorsStore,
+    path: &Path,
+    required: fn(&str) -> bool,
+) -> Result<LoadReport, ModelError> {
     if !path.is_file() {
         return Err(ModelError::io(path, std::io::Error::from(std::io::ErrorKind::NotFound)));
     }
-    let mut store = SafetensorsStore::from_file(path)
-        .with_predicate(trainable_filter)
-        .allow_partial(true)
-        .validate(false);
+    let mut store = store.validate(false);
     let result = selector.load_from(&mut store).map_err(|e| checkpoint_error(path, e))?;
     if let Some(error) = result.errors.first() {
         return Err(checkpoint_error(path, error));
     }
-    let missing: Vec<String> =
-        result.missing.into_iter().map(|(k, _)| k).filter(|k| is_trainable(k)).collect();
+    let missing: Vec<String> = result.missing.into_iter().map(|(k, _)| k).filter(|k| required(k)).collect();
     if !missing.is_empty() {
         return Err(ModelError::Missing { path: path.to_owned(), missing });
     }
@@ -302,24 +309,5 @@ pub fn export_merged(selector: &Selector, path: &Path) -> Result<(), ModelError>
 
 /// Reads a file written by [`export_merged`] into a selector without adapters.
 pub fn load_merged(selector: &mut Selector, path: &Path) -> Result<LoadReport, ModelError> {
-    if !path.is_file() {
-        return Err(ModelError::io(path, std::io::Error::from(std::io::ErrorKind::NotFound)));
-    }
-    let mut store = SafetensorsStore::from_file(path).validate(false);
-    let result = selector.load_from(&mut store).map_err(|e| checkpoint_error(path, e))?;
-    if let Some(error) = result.errors.first() {
-        return Err(checkpoint_error(path, error));
-    }
-    if !result.missing.is_empty() {
-        return Err(ModelError::Missing {
-            path: path.to_owned(),
-            missing: result.missing.into_iter().map(|(k, _)| k).collect(),
-        });
-    }
-    Ok(LoadReport {
-        path: path.to_owned(),
-        prefix: String::new(),
-        applied: result.applied,
-        unused: result.unused,
-    })
+    apply_selector(selector, SafetensorsStore::from_file(path), path, |_| true)
 }

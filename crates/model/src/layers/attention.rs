@@ -77,3 +77,22 @@ pub fn blocked_keys(valid: Tensor<2, Bool>, queries: usize) -> Tensor<4, Bool> {
     let [batch, keys] = valid.dims();
     valid.bool_not().reshape([batch, 1, 1, keys]).expand([batch, 1, queries, keys])
 }
+
+/// Splits the feature axis into heads.
+///
+/// # Shapes
+/// - `x`: `[batch, seq, heads · head_dim]` → `[batch, heads, seq, head_dim]`
+pub fn split_heads(x: Tensor<3>, heads: usize) -> Tensor<4> {
+    let [batch, seq, width] = x.dims();
+    assert!(width % heads == 0, "width {width} does not split into {heads} heads");
+    x.reshape([batch, seq, heads, width / heads]).swap_dims(1, 2)
+}
+
+/// Inverse of [`split_heads`].
+///
+/// # Shapes
+/// - `x`: `[batch, heads, seq, head_dim]` → `[batch, seq, heads · head_dim]`
+pub fn merge_heads(x: Tensor<4>) -> Tensor<3> {
+    let [batch, heads, seq, head_dim] = x.dims();
+    x.swap_dims(1, 2).reshape([batch, seq, heads * head_dim])
+}

@@ -5,7 +5,7 @@ pub mod mlp;
 pub mod norm;
 pub mod rope;
 
-pub use attention::{blocked_keys, prefix_lm_mask, scaled_dot_product};
+pub use attention::{blocked_keys, merge_heads, prefix_lm_mask, scaled_dot_product, split_heads};
 pub use mlp::{GeGlu, GeGluConfig, GeluMlp, GeluMlpConfig};
 pub use norm::{GemmaRmsNorm, GemmaRmsNormConfig};
 pub use rope::Rope;
