@@ -4,7 +4,7 @@
 Builds the same scoring head as `crates/model/src/scorer.rs` — LayerNorm + linear
 context tokens, a learned STOP embedding, MLP_a(action) + length embedding, pre-LN
 transformer layers with full attention and an invalid-key mask, a final norm and
-MLP_score, gelu-tanh everywhere — and times forward + backward + AdamW
+MLP_score, exact (erf) GELU as the selector heads use — and times forward + backward + AdamW
 (eps 1e-8, weight decay 0.01) on random inputs, loss = mean(score²).
 
 Prints one JSON line: samples_per_s, step_s, params, torch version, threads.
@@ -28,7 +28,7 @@ class Mlp(nn.Module):
         self.fc2 = nn.Linear(d_hidden, d_out)
 
     def forward(self, x):
-        return self.fc2(F.gelu(self.fc1(x), approximate="tanh"))
+        return self.fc2(F.gelu(self.fc1(x)))
 
 
 class Layer(nn.Module):

@@ -115,20 +115,30 @@ pub fn scorer(args: ScorerBench) -> anyhow::Result<()> {
         args.device,
         rayon::current_num_threads()
     );
-    let mut step = || -> anyhow::Result<()> {
+    // Forward (with the loss), backward and the optimizer step, timed apart.
+    let mut phases = [0.0f64; 3];
+    let mut step = |phases: &mut [f64; 3]| -> anyhow::Result<()> {
+        let t0 = Instant::now();
         let scores = model.forward(anchor.clone(), hidden.clone(), actions.clone(), valid.clone());
         let loss = scores.square().mean();
+        device.sync().context("device sync")?;
+        let t1 = Instant::now();
         let grads = GradientsParams::from_grads(loss.backward(), &model);
+        device.sync().context("device sync")?;
+        let t2 = Instant::now();
         model = optimizer.step(1e-4, model.clone(), grads);
         device.sync().context("device sync")?;
+        for (phase, (from, to)) in phases.iter_mut().zip([(t0, t1), (t1, t2), (t2, Instant::now())]) {
+            *phase += (to - from).as_secs_f64();
+        }
         Ok(())
     };
     for _ in 0..args.warmup {
-        step()?;
+        step(&mut [0.0; 3])?;
     }
     let start = Instant::now();
     for _ in 0..args.steps {
-        step()?;
+        step(&mut phases)?;
     }
     let step_s = start.elapsed().as_secs_f64() / args.steps as f64;
     let rate = b as f64 / step_s;
@@ -136,6 +146,8 @@ pub fn scorer(args: ScorerBench) -> anyhow::Result<()> {
         "burn {}: {rate:.1} samples/s ({:.3} s per forward + backward + AdamW step)",
         args.device, step_s
     );
+    let [forward, backward, update] = phases.map(|p| p / args.steps as f64);
+    println!("  forward {forward:.3} s, backward {backward:.3} s, AdamW {update:.3} s");
 
     let script_args: Vec<String> = [
         ("--batch", b),

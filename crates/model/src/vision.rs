@@ -82,7 +82,9 @@ impl VisionConfig {
                     num_heads: self.num_attention_heads,
                 },
                 layer_norm2: LayerNormConfig::new(d).with_epsilon(self.layer_norm_eps).init(device),
-                mlp: GeluMlpConfig::new(d, self.intermediate_size, d).init(device),
+                mlp: GeluMlpConfig::new(d, self.intermediate_size, d)
+                    .with_tanh_approximation(true)
+                    .init(device),
             })
             .collect();
         Vision {
