@@ -256,7 +256,7 @@ pub fn selector(args: SelectorBench) -> anyhow::Result<()> {
     let plain = inference.devices().into_iter().next().unwrap_or_else(|| device.clone());
     let (images, state, commands, pool, actions, valid) = input(1, 20, &plain);
     let anchor = inference.anchor(pool, &[2]);
-    let mut decide = || -> anyhow::Result<()> {
+    let decide = || -> anyhow::Result<()> {
         let input = SelectorInput {
             images: images.clone(),
             state: state.clone(),

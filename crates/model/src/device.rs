@@ -65,7 +65,10 @@ impl DeviceKind {
     pub fn device(self) -> Result<Device, DeviceError> {
         match self {
             Self::Flex => Ok(Device::flex()),
+            // burn marks its libtorch backend deprecated; it stays, behind a feature, for the
+            // users who run on libtorch.
             #[cfg(feature = "tch")]
+            #[allow(deprecated)]
             Self::Libtorch => Ok(Device::libtorch()),
             #[cfg(not(feature = "tch"))]
             Self::Libtorch => Err(DeviceError::NotBuilt { device: self.to_string(), feature: "tch" }),

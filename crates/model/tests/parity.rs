@@ -214,6 +214,14 @@ fn a_shallow_backbone_loads_only_its_layers() {
     let out = shallow
         .forward(BackboneInput::new(shallow.embed(io.int_tensor("input_ids", &device))).blocked(blocked));
     assert_close("output of layer 1", out.last, io.float("hidden_states_2", &device));
+
+    // The same through a layer range of the full decoder.
+    let mut full = gemma_config().init(&device);
+    load_backbone(&mut full, &golden("gemma.safetensors")).unwrap();
+    let blocked = prefix_lm_mask(&[6, 4], &[10, 10], 10, &device);
+    let input =
+        BackboneInput::new(full.embed(io.int_tensor("input_ids", &device))).blocked(blocked).layers(0..2);
+    assert_close("layers 0..2", full.forward(input).last, io.float("hidden_states_2", &device));
 }
 
 #[test]
