@@ -117,6 +117,7 @@ pub(super) fn run_reference<T: for<'de> Deserialize<'de>>(
     args: &ReferenceArgs,
     script: &str,
     script_args: &[String],
+    setup: &str,
 ) -> Option<T> {
     if args.no_reference {
         return None;
@@ -125,17 +126,14 @@ pub(super) fn run_reference<T: for<'de> Deserialize<'de>>(
     let output = match Command::new(&python).arg(repo_file(script)).args(script_args).output() {
         Ok(output) => output,
         Err(err) => {
-            println!(
-                "reference: not run ({}: {err}); install it with scripts/setup-python.sh",
-                python.display()
-            );
+            println!("reference: not run ({}: {err}); install it with {setup}", python.display());
             return None;
         }
     };
     if !output.status.success() {
         let stderr = String::from_utf8_lossy(&output.stderr);
         let last = stderr.lines().last().unwrap_or("no output");
-        println!("reference: {script} failed ({last}); scripts/setup-python.sh installs its packages");
+        println!("reference: {script} failed ({last}); {setup} installs its packages");
         return None;
     }
     let stdout = String::from_utf8_lossy(&output.stdout);
@@ -239,9 +237,12 @@ fn labels(args: LabelsBench) -> anyhow::Result<()> {
         format!("--failure-frames={}", c.failure_frames),
         format!("--seed={}", c.seed),
     ];
-    if let Some(reference) =
-        run_reference::<LabelsReference>(&args.reference, "scripts/bench_labels_reference.py", &script_args)
-    {
+    if let Some(reference) = run_reference::<LabelsReference>(
+        &args.reference,
+        "scripts/bench_labels_reference.py",
+        &script_args,
+        "scripts/setup-python.sh",
+    ) {
         let same = (reference.samples, reference.rho_sum, reference.y_stop, reference.pairs)
             == (samples, rho_sum, y_stop, pairs);
         println!(
@@ -323,9 +324,12 @@ fn loader(args: LoaderBench) -> anyhow::Result<()> {
         csv.display().to_string(),
         format!("--horizon={}", config.horizon),
     ];
-    if let Some(reference) =
-        run_reference::<LoaderReference>(&args.reference, "scripts/bench_loader_reference.py", &script_args)
-    {
+    if let Some(reference) = run_reference::<LoaderReference>(
+        &args.reference,
+        "scripts/bench_loader_reference.py",
+        &script_args,
+        "scripts/setup-python.sh",
+    ) {
         let rate = reference.samples as f64 / reference.seconds;
         println!(
             "reference (pyarrow {} + numpy + Pillow, one process): {rate:.0} samples/s",

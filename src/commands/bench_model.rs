@@ -167,9 +167,12 @@ pub fn scorer(args: ScorerBench) -> anyhow::Result<()> {
     .collect();
     let torch_python =
         ReferenceArgs { python: args.reference.python.clone().or_else(torch_python), ..args.reference };
-    if let Some(reference) =
-        run_reference::<ScorerReference>(&torch_python, "scripts/bench_reference.py", &script_args)
-    {
+    if let Some(reference) = run_reference::<ScorerReference>(
+        &torch_python,
+        "scripts/bench_reference.py",
+        &script_args,
+        "scripts/setup-torch.sh",
+    ) {
         anyhow::ensure!(
             reference.params == model.num_params(),
             "the PyTorch reference has {} parameters, burn's scorer {}: the two models differ",

@@ -3,8 +3,9 @@
 //!
 //! The whole of `X_t` is one bidirectional prefix: it is an encoding pass, and
 //! every token should see the command. Padding after short commands is hidden.
-//! The layers are the planner's own (their tensors are shared, not copied); LoRA
-//! attaches to this copy only, so the planner keeps generating with its weights.
+//! Built by [`crate::Selector::from_planner`], the layers are the planner's own
+//! (the tensors are shared, not copied); LoRA attaches to this copy only, so the
+//! planner keeps generating with its weights.
 //!
 //! Shape legend: `b` batch, `c·K` pruned visual tokens, `L` command tokens,
 //! `d_s` state width, `d` backbone width.
@@ -85,6 +86,11 @@ impl Context {
     pub fn forward(&self, visual: Tensor<3>, state: Tensor<2>, commands: &Commands) -> Tensor<2> {
         let [b, visual_tokens, d] = visual.dims();
         let longest = commands.ids.dims()[1];
+        assert_eq!(commands.lengths.len(), b, "one command length per batch row");
+        assert!(
+            commands.lengths.iter().all(|len| (1..=longest).contains(len)),
+            "command lengths must be in 1..={longest}"
+        );
         let device = visual.device();
         let state = self.state_mlp.forward(state).unsqueeze_dim::<3>(1); // [b, 1, d]
         let command = self.backbone.embed(commands.ids.clone()); // [b, L, d]

@@ -13,7 +13,7 @@
 use burn::config::Config;
 use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
-use burn::tensor::{Device, Int, Tensor};
+use burn::tensor::{Device, Int, Tensor, TensorData};
 
 use crate::backbone::{Backbone, BackboneConfig, BackboneInput, Generation, GenerationOptions};
 use crate::layers::prefix_lm_mask;
@@ -90,31 +90,54 @@ impl Planner {
         Tensor::cat(vec![self.image_embeddings(pixels), self.language_model.embed(prompt)], 1)
     }
 
-    /// Teacher-forced logits of `command` after the prompt, for planner training.
-    /// Commands are right-padded; `command_lengths` counts real tokens.
+    /// Teacher-forced logits of each command after its prompt, for planner training.
+    /// Row `i` is laid out as `[images; prompts[i]; commands[i]; padding]`, so prompts
+    /// and commands of any lengths batch together and positions stay contiguous, as
+    /// in generation.
     ///
     /// # Shapes
-    /// - `pixels`: `[b, c, 3, image, image]`; `prompt`: `[b, s]`; `command`: `[b, L]`
-    /// - output: `[b, L, vocab]`, row `j` predicting `command[j]` (from the token before it)
+    /// - `pixels`: `[b, c, 3, image, image]`; `prompts`, `commands`: `b` id lists
+    /// - output: `[b, L, vocab]` with `L` the longest command; entry `[i, j]` predicts
+    ///   `commands[i][j]` (entries past a command's end are padding)
     pub fn command_logits(
         &self,
         pixels: Tensor<5>,
-        prompt: Tensor<2, Int>,
-        command: Tensor<2, Int>,
-        command_lengths: &[usize],
+        prompts: &[Vec<u32>],
+        commands: &[Vec<u32>],
+        pad: u32,
     ) -> Tensor<3> {
-        let prefix = self.prompt_embeddings(pixels, prompt);
-        let [b, p, _] = prefix.dims();
-        let l = command.dims()[1];
-        let x = Tensor::cat(vec![prefix, self.language_model.embed(command)], 1); // [b, p + L, d]
-        let prefixes = vec![p; b];
-        let lengths: Vec<usize> = command_lengths.iter().map(|len| p + len).collect();
-        let blocked = prefix_lm_mask(&prefixes, &lengths, p + l, &x.device());
+        let b = prompts.len();
+        assert_eq!(commands.len(), b, "one command per prompt");
+        assert!(
+            prompts.iter().chain(commands).all(|ids| !ids.is_empty()),
+            "prompts and commands need a token"
+        );
+        let device = pixels.device();
+        let images = self.image_embeddings(pixels); // [b, c·n, d]
+        let [_, image_tokens, d] = images.dims();
+        let text_len = prompts.iter().zip(commands).map(|(p, c)| p.len() + c.len()).max().unwrap_or(1);
+        let longest_command = commands.iter().map(Vec::len).max().unwrap_or(1);
+        let mut ids = Vec::with_capacity(b * text_len);
+        let mut targets = Vec::with_capacity(b * longest_command);
+        for (prompt, command) in prompts.iter().zip(commands) {
+            let row: Vec<i64> = prompt.iter().chain(command).map(|&t| i64::from(t)).collect();
+            ids.extend(row.iter().copied().chain(std::iter::repeat_n(i64::from(pad), text_len - row.len())));
+            // The token before command[j] predicts it; padding entries repeat the last one.
+            let first = image_tokens + prompt.len() - 1;
+            targets.extend((0..longest_command).map(|j| (first + j.min(command.len() - 1)) as i64));
+        }
+        let ids = Tensor::<2, Int>::from_data(TensorData::new(ids, [b, text_len]), &device);
+        let x = Tensor::cat(vec![images, self.language_model.embed(ids)], 1); // [b, c·n + T, d]
+        let prefixes: Vec<usize> = prompts.iter().map(|p| image_tokens + p.len()).collect();
+        let lengths: Vec<usize> =
+            prompts.iter().zip(commands).map(|(p, c)| image_tokens + p.len() + c.len()).collect();
+        let blocked = prefix_lm_mask(&prefixes, &lengths, image_tokens + text_len, &device);
         let out = self
             .language_model
             .forward(BackboneInput::new(x).first_position(FIRST_POSITION).blocked(blocked));
-        // Position p - 1 (the prompt's last token) predicts the first command token.
-        self.language_model.logits(out.last.narrow(1, p - 1, l))
+        let targets = Tensor::<2, Int>::from_data(TensorData::new(targets, [b, longest_command]), &device);
+        let predicting = out.last.gather(1, targets.unsqueeze_dim::<3>(2).expand([b, longest_command, d])); // [b, L, d]
+        self.language_model.logits(predicting)
     }
 
     /// Greedy generation of the next command with a KV cache, one observation; the

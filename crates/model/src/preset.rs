@@ -161,6 +161,19 @@ impl ModelPreset {
         if self.cameras == 0 {
             return invalid("cameras", "must be at least 1".into());
         }
+        for (field, value) in [
+            ("vision.num_attention_heads", v.num_attention_heads),
+            ("backbone.num_attention_heads", b.num_attention_heads),
+            ("backbone.num_key_value_heads", b.num_key_value_heads),
+            ("pruning.queries", self.pruning.queries),
+            ("pruning.width", self.pruning.width),
+            ("scorer.d_model", self.scorer.d_model),
+            ("scorer.num_layers", self.scorer.num_layers),
+        ] {
+            if value == 0 {
+                return invalid(field, "must be at least 1".into());
+            }
+        }
         if v.patch_size == 0 || v.image_size % v.patch_size != 0 {
             return invalid(
                 "vision.image_size",

@@ -174,8 +174,13 @@ impl Scorer {
         actions: Tensor<3>,
         valid: Tensor<2, Bool>,
     ) -> Tensor<2> {
-        let [b, horizon, _] = actions.dims();
+        let [b, horizon, d_a] = actions.dims();
         let d_r = self.stop_embedding.dims()[0];
+        // Actions past the episode end are zeroed: hidden keys get zero attention, but a
+        // NaN in their values would still poison the weighted sum.
+        let beyond_end =
+            valid.clone().narrow(1, 1, horizon).bool_not().unsqueeze_dim::<3>(2).expand([b, horizon, d_a]);
+        let actions = actions.mask_fill(beyond_end, 0.0);
         let e_alpha = self.anchor_proj.forward(self.anchor_norm.forward(anchor)).unsqueeze_dim::<3>(1); // [b, 1, d_r]
         let e_m = self.hidden_proj.forward(self.hidden_norm.forward(hidden)).unsqueeze_dim::<3>(1); // [b, 1, d_r]
         let e_stop = self.stop_embedding.val().reshape([1, 1, d_r]).expand([b, 1, d_r]); // [b, 1, d_r]

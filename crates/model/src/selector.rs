@@ -13,7 +13,9 @@ use burn::module::{Lora, Module, ParamGroup};
 use burn::tensor::{Bool, Device, Tensor};
 
 use crate::anchor::{Anchor, AnchorConfig};
+use crate::backbone::Backbone;
 use crate::context::{Commands, Context, ContextConfig};
+use crate::planner::Planner;
 use crate::pruning::{Pruning, PruningConfig};
 use crate::scorer::{Scorer, ScorerConfig};
 use crate::vision::{Vision, VisionConfig};
@@ -69,7 +71,7 @@ impl SelectorConfig {
 /// The selector.
 #[derive(Module, Debug)]
 pub struct Selector {
-    /// Frozen SigLIP tower (shared with the planner).
+    /// Frozen SigLIP tower (shared with the planner by [`Selector::from_planner`]).
     pub vision: Vision,
     /// Anchor MLP and history attention.
     pub anchor: Anchor,
@@ -110,6 +112,29 @@ pub struct SelectorOutput {
 }
 
 impl Selector {
+    /// A selector on top of a (loaded) planner: the vision tower, the embedding and
+    /// the first `ℓ_m` decoder layers are the planner's tensors (shared, not copied);
+    /// the heads are fresh.
+    pub fn from_planner(config: &SelectorConfig, planner: &Planner, device: &Device) -> Self {
+        let backbone = &planner.language_model;
+        assert!(config.context.layers <= backbone.layers.len(), "the planner has fewer layers than ℓ_m");
+        let mut context = config.context.init(device);
+        context.backbone = Backbone {
+            embed_tokens: backbone.embed_tokens.clone(),
+            layers: backbone.layers[..config.context.layers].to_vec(),
+            norm: backbone.norm.clone(),
+            head_dim: backbone.head_dim,
+            rope_theta: backbone.rope_theta,
+        };
+        Selector {
+            vision: planner.vision_tower.clone(),
+            anchor: config.anchor.init(device),
+            pruning: config.pruning.init(device),
+            context,
+            scorer: config.scorer.init(device),
+        }
+    }
+
     /// Fused anchors from planner penultimate states.
     ///
     /// # Shapes
@@ -228,7 +253,17 @@ pub fn decide(scores: &[f32], valid: &[bool]) -> Decision {
 pub fn decide_batch(scores: &Tensor<2>, valid: &Tensor<2, Bool>) -> Vec<Decision> {
     let [b, candidates] = scores.dims();
     let scores = scores.to_data().convert::<f32>().try_to_vec::<f32>().expect("f32 scores");
-    let valid = valid.to_data().try_to_vec::<bool>().expect("bool validity");
+    // Through integers: GPU backends store booleans as integers, flex natively.
+    let valid: Vec<bool> = valid
+        .clone()
+        .int()
+        .to_data()
+        .convert::<i64>()
+        .try_to_vec::<i64>()
+        .expect("validity")
+        .into_iter()
+        .map(|v| v != 0)
+        .collect();
     (0..b)
         .map(|i| {
             decide(

@@ -213,6 +213,7 @@ mod tests {
         assert_eq!(state_bin(-1.0, 256), 0);
         assert_eq!(state_bin(1.0, 256), 255);
         assert_eq!(state_bin(0.0, 256), 128);
-        assert_eq!(state_bin(f32::NAN.max(-3.0), 4), 0);
+        assert_eq!(state_bin(-3.0, 4), 0);
+        assert_eq!(state_bin(f32::NAN, 4), 0, "NaN lands in the first bin, not out of range");
     }
 }

@@ -138,7 +138,7 @@ pub fn load_part<M: ModuleSnapshot>(
                 expected: expected.to_vec(),
                 found: found.to_vec(),
             },
-            other => checkpoint_error(path, other),
+            other => checkpoint_error(path, format!("{other} ({} error(s) in all)", result.errors.len())),
         });
     }
     if !result.missing.is_empty() {
@@ -212,6 +212,16 @@ pub fn load_planner(planner: &mut Planner, path: &Path) -> Result<PlannerLoadRep
         load_projector(&mut planner.multi_modal_projector, path)?,
         load_backbone(&mut planner.language_model, path)?,
     ];
+    // A planner is never partial: layers beyond the configured ones would silently
+    // move the penultimate layer the anchor reads.
+    if let Some(key) = parts.iter().flat_map(|part| &part.unused).next() {
+        return Err(checkpoint_error(
+            path,
+            format!(
+                "`{key}` has no place in the configured planner (is the preset's depth or width that of the checkpoint?)"
+            ),
+        ));
+    }
     let unclaimed = checkpoint_keys(path)?
         .into_iter()
         .filter(|key| !parts.iter().any(|part| !part.prefix.is_empty() && key.starts_with(&part.prefix)))
@@ -283,10 +293,23 @@ fn apply_selector(
         return Err(ModelError::io(path, std::io::Error::from(std::io::ErrorKind::NotFound)));
     }
     let mut store = store.validate(false);
+    let dtype = float_dtypes(selector);
     let result = selector.load_from(&mut store).map_err(|e| checkpoint_error(path, e))?;
     if let Some(error) = result.errors.first() {
-        return Err(checkpoint_error(path, error));
+        return Err(checkpoint_error(path, format!("{error} ({} error(s) in all)", result.errors.len())));
     }
+    // A tensor without a place means the selector differs from the one saved, e.g.
+    // LoRA factors offered to a selector without adapters: refuse rather than drop them.
+    if let Some(key) = result.unused.first() {
+        return Err(checkpoint_error(
+            path,
+            format!(
+                "`{key}` has no place in this selector ({} such tensor(s); were adapters attached with `with_lora`?)",
+                result.unused.len()
+            ),
+        ));
+    }
+    *selector = cast_floats(selector.clone(), dtype);
     let missing: Vec<String> = result.missing.into_iter().map(|(k, _)| k).filter(|k| required(k)).collect();
     if !missing.is_empty() {
         return Err(ModelError::Missing { path: path.to_owned(), missing });

@@ -173,6 +173,27 @@ fn check_planner(checkpoint: &str) -> Vec<String> {
         planner.language_model.logits(out.last),
         io.float("prefix_logits", &device),
     );
+    // Teacher forcing over a ragged batch: each row predicts its command from its own prompt.
+    let prompt: Vec<u32> = tokens(&io.ints("input_ids").1[16..]);
+    let generated = tokens(&io.ints("generated_tokens").1);
+    let short_prompt = prompt[..3].to_vec();
+    let both = Tensor::cat(vec![pixels.clone(), pixels.clone()], 0);
+    let batched = planner.command_logits(
+        both,
+        &[prompt.clone(), short_prompt.clone()],
+        &[generated[..4].to_vec(), generated[..2].to_vec()],
+        0,
+    );
+    let first = planner.command_logits(pixels.clone(), &[prompt.clone()], &[generated[..4].to_vec()], 0);
+    let second = planner.command_logits(pixels.clone(), &[short_prompt], &[generated[..2].to_vec()], 0);
+    assert_close("ragged row 0", batched.clone().narrow(0, 0, 1), first.clone());
+    assert_close("ragged row 1", batched.narrow(0, 1, 1).narrow(1, 0, 2), second);
+    // Its first prediction is the prompt's last position.
+    let last_prompt = io.float::<3>("prefix_logits", &device).narrow(1, 20, 1);
+    assert_close("first command logits", first.narrow(1, 0, 1), last_prompt);
+
+    let stops_early = planner.generate(pixels.clone(), ids.clone(), generated[0], 6);
+    assert_eq!(stops_early.tokens, vec![generated[0]], "generation ends at the end-of-sequence token");
     let generation = planner.generate(pixels, ids, 2, 6);
     assert_eq!(generation.tokens, tokens(&io.ints("generated_tokens").1), "PaliGemma greedy tokens");
     assert_close("anchor source", generation.penultimate, io.float("generated_penultimate", &device));
@@ -202,6 +223,12 @@ fn paligemma_planner_matches_from_lerobot_pi05_keys() {
 #[test]
 fn a_shallow_backbone_loads_only_its_layers() {
     let device = Device::flex();
+    // A planner must hold every layer of its checkpoint: a shallower one is refused.
+    let mut truncated =
+        PlannerConfig::new(siglip_config(), gemma_config().with_num_hidden_layers(2)).init(&device);
+    let error = load_planner(&mut truncated, &golden("paligemma.safetensors")).unwrap_err().to_string();
+    assert!(error.contains("layers.2."), "{error}");
+
     let mut shallow = gemma_config().init_layers(2, &device);
     let report = load_backbone(&mut shallow, &golden("gemma.safetensors")).unwrap();
     assert!(

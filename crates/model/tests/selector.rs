@@ -173,7 +173,12 @@ fn trainable_weights_round_trip() {
     assert!(before > 1e-3, "the copies must differ before loading");
     let report = load_trainable(&mut fresh, &file).unwrap();
     assert!(report.applied.iter().any(|p| p.ends_with(".lora.b")), "LoRA factors are part of the file");
-    assert!(report.applied.iter().all(|p| is_trainable(p)), "frozen weights are not");
+    let keys = sparkvla_model::weights::checkpoint_keys(&file).unwrap();
+    assert!(keys.iter().all(|k| is_trainable(k)), "frozen weights were written: {keys:?}");
+    assert!(
+        keys.iter().any(|k| k.starts_with("context.state_mlp."))
+            && keys.iter().any(|k| k.starts_with("pruning."))
+    );
     let after = (scores(&trained) - scores(&fresh)).abs().max().into_scalar::<f32>();
     assert!(after < 1e-6, "reloaded selector differs by {after}");
 }
@@ -215,4 +220,57 @@ fn merged_export_needs_no_adapters() {
     let scores = |selector: &Selector| selector.forward(batch(&config, 2, &device).input).scores;
     let diff = (scores(&trained) - scores(&plain)).abs().max().into_scalar::<f32>();
     assert!(diff < 1e-4, "merged selector differs by {diff}");
+}
+
+#[test]
+fn adapters_offered_to_a_selector_without_them_are_refused() {
+    let device = Device::flex();
+    let config = preset().selector_config();
+    let trained = config.init(&device).with_lora(&LoraConfig::new());
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("selector.safetensors");
+    save_trainable(&trained, &file).unwrap();
+    let mut plain = config.init(&device);
+    let error = load_trainable(&mut plain, &file).unwrap_err().to_string();
+    assert!(error.contains("lora") && error.contains("with_lora"), "{error}");
+}
+
+#[test]
+fn context_ignores_command_padding() {
+    let device = Device::flex();
+    let config = preset().selector_config();
+    let selector = config.init(&device);
+    let d = config.context.backbone.hidden_size;
+    let visual = uniform([1, config.cameras * config.pruning.tokens, d], 40, &device);
+    let state = uniform([1, config.context.state_dim], 41, &device);
+    let alone = selector.context.forward(
+        visual.clone(),
+        state.clone(),
+        &Commands::from_ids(&[vec![5, 6]], 0, &device),
+    );
+    let padded = selector.context.forward(
+        Tensor::cat(vec![visual.clone(), visual], 0),
+        Tensor::cat(vec![state.clone(), state], 0),
+        &Commands::from_ids(&[vec![5, 6], vec![7, 8, 9, 10, 11]], 3, &device),
+    );
+    let diff = (alone - padded.narrow(0, 0, 1)).abs().max().into_scalar::<f32>();
+    assert!(diff < 1e-5, "m_t moved by {diff} when padded beside a longer command");
+}
+
+#[test]
+fn a_selector_built_on_a_planner_shares_its_frozen_weights() {
+    let device = Device::flex();
+    let preset = preset();
+    let planner = preset.planner_config().init(&device);
+    let selector = Selector::from_planner(&preset.selector_config(), &planner, &device);
+    assert_eq!(selector.context.backbone.layers.len(), preset.context_layers);
+    let same = |a: Tensor<2>, b: Tensor<2>| (a - b).abs().max().into_scalar::<f32>() == 0.0;
+    assert!(same(
+        selector.context.backbone.layers[1].self_attn.q_proj.weight.val(),
+        planner.language_model.layers[1].self_attn.q_proj.weight.val()
+    ));
+    assert!(same(
+        selector.vision.post_layernorm.gamma.val().unsqueeze(),
+        planner.vision_tower.post_layernorm.gamma.val().unsqueeze()
+    ));
 }

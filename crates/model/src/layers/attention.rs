@@ -96,3 +96,42 @@ pub fn merge_heads(x: Tensor<4>) -> Tensor<3> {
     let [batch, heads, seq, head_dim] = x.dims();
     x.swap_dims(1, 2).reshape([batch, seq, heads * head_dim])
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::testing::{assert_close, device, random};
+
+    #[test]
+    fn grouped_heads_serve_contiguous_query_heads() {
+        let device = device();
+        let q = random([2, 4, 3, 8], 1, &device);
+        let k = random([2, 2, 5, 8], 2, &device);
+        let v = random([2, 2, 5, 8], 3, &device);
+        // Query heads 0–1 share key/value head 0, heads 2–3 share head 1.
+        let repeat = |t: Tensor<4>| {
+            Tensor::cat(
+                vec![
+                    t.clone().narrow(1, 0, 1),
+                    t.clone().narrow(1, 0, 1),
+                    t.clone().narrow(1, 1, 1),
+                    t.narrow(1, 1, 1),
+                ],
+                1,
+            )
+        };
+        let grouped = scaled_dot_product(q.clone(), k.clone(), v.clone(), None, 0.3);
+        let explicit = scaled_dot_product(q, repeat(k), repeat(v), None, 0.3);
+        assert_close(&grouped, &explicit, 1e-6);
+    }
+
+    #[test]
+    fn prefix_lm_mask_is_bidirectional_then_causal_and_hides_padding() {
+        let device = device();
+        let mask = prefix_lm_mask(&[2], &[4], 5, &device).into_data().try_to_vec::<bool>().unwrap();
+        let row = |i: usize| mask[i * 5..(i + 1) * 5].iter().map(|&blocked| !blocked).collect::<Vec<_>>();
+        assert_eq!(row(0), [true, true, false, false, false]); // prefix sees the whole prefix
+        assert_eq!(row(2), [true, true, true, false, false]); // suffix is causal
+        assert_eq!(row(3), [true, true, true, true, false]); // padding key 4 hidden
+    }
+}
