@@ -107,9 +107,6 @@ pub fn load_part<M: ModuleSnapshot>(
     part: Part,
     path: &Path,
 ) -> Result<LoadReport, ModelError> {
-    if !path.is_file() {
-        return Err(ModelError::io(path, std::io::Error::from(std::io::ErrorKind::NotFound)));
-    }
     let keys = checkpoint_keys(path)?;
     let prefix = find_prefix(part, &keys).ok_or_else(|| {
         checkpoint_error(
@@ -117,7 +114,7 @@ pub fn load_part<M: ModuleSnapshot>(
             format!("no {part:?} weights: no key ends in `{}` under a known prefix", part.marker()),
         )
     })?;
-    let dtypes = float_dtypes(module);
+    let dtype = float_dtype(module);
     let mut store = SafetensorsStore::from_file(path)
         .with_from_adapter(PyTorchToBurnAdapter)
         .allow_partial(true)
@@ -154,7 +151,7 @@ pub fn load_part<M: ModuleSnapshot>(
         .filter(|key| prefix.is_empty() || keys.iter().any(|k| k.strip_prefix(prefix) == Some(key.as_str())))
         .map(|key| format!("{prefix}{key}"))
         .collect();
-    *module = cast_floats(module.clone(), dtypes);
+    *module = cast_floats(module.clone(), dtype);
     Ok(LoadReport { path: path.to_owned(), prefix: prefix.to_owned(), applied: result.applied, unused })
 }
 
@@ -230,7 +227,7 @@ pub fn load_planner(planner: &mut Planner, path: &Path) -> Result<PlannerLoadRep
 }
 
 /// The dtype of the module's first float parameter (the run's float type), if any.
-fn float_dtypes<M: Module>(module: &M) -> Option<FloatDType> {
+fn float_dtype<M: Module>(module: &M) -> Option<FloatDType> {
     struct First(Option<FloatDType>);
     impl burn::module::ModuleVisitor for First {
         fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
@@ -293,7 +290,7 @@ fn apply_selector(
         return Err(ModelError::io(path, std::io::Error::from(std::io::ErrorKind::NotFound)));
     }
     let mut store = store.validate(false);
-    let dtype = float_dtypes(selector);
+    let dtype = float_dtype(selector);
     let result = selector.load_from(&mut store).map_err(|e| checkpoint_error(path, e))?;
     if let Some(error) = result.errors.first() {
         return Err(checkpoint_error(path, format!("{error} ({} error(s) in all)", result.errors.len())));
