@@ -28,6 +28,11 @@ enum Command {
     /// Create and inspect datasets.
     #[command(subcommand)]
     Dataset(commands::dataset::DatasetCommand),
+    /// Train the planner and the selector (the phases of a run configuration).
+    Train(commands::train::TrainArgs),
+    /// Evaluate selector checkpoints.
+    #[command(subcommand)]
+    Eval(commands::eval::EvalCommand),
     /// Measure throughput on this machine.
     #[command(subcommand)]
     Bench(commands::bench::BenchCommand),
@@ -41,6 +46,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Labels(command) => commands::labels::run(command),
         Command::Dataset(command) => commands::dataset::run(command),
         Command::Import(command) => commands::import::run(command),
+        Command::Train(args) => commands::train::run(args),
+        Command::Eval(command) => commands::eval::run(command),
         Command::Bench(command) => commands::bench::run(command),
     }
 }

@@ -3,5 +3,7 @@
 pub mod bench;
 pub mod bench_model;
 pub mod dataset;
+pub mod eval;
 pub mod import;
 pub mod labels;
+pub mod train;

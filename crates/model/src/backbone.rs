@@ -13,7 +13,7 @@ use std::ops::Range;
 
 use burn::config::Config;
 use burn::module::Module;
-use burn::nn::{Embedding, EmbeddingConfig, Linear, LinearConfig};
+use burn::nn::{Embedding, EmbeddingConfig, Initializer, Linear, LinearConfig};
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 
 use crate::layers::{
@@ -71,7 +71,11 @@ impl BackboneConfig {
             self.num_hidden_layers
         );
         Backbone {
-            embed_tokens: EmbeddingConfig::new(self.vocab_size, self.hidden_size).init(device),
+            // Gemma's initializer range: a unit-variance table, scaled by √d on the way in
+            // and tied to the head on the way out, starts with logits of size ~d.
+            embed_tokens: EmbeddingConfig::new(self.vocab_size, self.hidden_size)
+                .with_initializer(Initializer::Normal { mean: 0.0, std: 0.02 })
+                .init(device),
             layers: (0..layers).map(|_| self.init_layer(device)).collect(),
             norm: GemmaRmsNormConfig::new(self.hidden_size).with_epsilon(self.rms_norm_eps).init(device),
             head_dim: self.head_dim,

@@ -11,12 +11,15 @@
 //! width, `d` backbone width, `s` prompt tokens.
 
 use burn::config::Config;
-use burn::module::Module;
+use burn::module::{Lora, Module, ParamGroup};
 use burn::nn::{Linear, LinearConfig};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
-use crate::backbone::{Backbone, BackboneConfig, BackboneInput, Generation, GenerationOptions};
+use crate::backbone::{
+    Backbone, BackboneConfig, BackboneInput, BackboneOutput, Generation, GenerationOptions,
+};
 use crate::layers::prefix_lm_mask;
+use crate::selector::LoraConfig;
 use crate::vision::{Vision, VisionConfig};
 
 /// PaliGemma numbers rotary positions from 1 (`cache_position + 1`).
@@ -106,6 +109,61 @@ impl Planner {
         commands: &[Vec<u32>],
         pad: u32,
     ) -> Tensor<3> {
+        let (out, layout) = self.teacher_forced(pixels, prompts, commands, pad, false);
+        let b = prompts.len();
+        let longest_command = commands.iter().map(Vec::len).max().unwrap_or(1);
+        let d = self.language_model.width();
+        let mut targets = Vec::with_capacity(b * longest_command);
+        for (prompt, command) in prompts.iter().zip(commands) {
+            // The token before command[j] predicts it; padding entries repeat the last one.
+            let first = layout.image_tokens + prompt.len() - 1;
+            targets.extend((0..longest_command).map(|j| (first + j.min(command.len() - 1)) as i64));
+        }
+        let targets =
+            Tensor::<2, Int>::from_data(TensorData::new(targets, [b, longest_command]), &layout.device);
+        let predicting = out.last.gather(1, targets.unsqueeze_dim::<3>(2).expand([b, longest_command, d])); // [b, L, d]
+        self.language_model.logits(predicting)
+    }
+
+    /// Teacher-forced raw anchor sources: the penultimate-layer state at each command's
+    /// last token (its `<eos>`), with the prompt and the whole command in view — what
+    /// [`Planner::generate`] returns as [`Generation::penultimate`] once it has
+    /// generated that command. The selector phase computes its anchors this way from
+    /// the annotated commands.
+    ///
+    /// # Shapes
+    /// - `pixels`: `[b, c, 3, image, image]`; `prompts`, `commands`: `b` id lists
+    /// - output: `[b, d]`
+    pub fn anchor_sources(
+        &self,
+        pixels: Tensor<5>,
+        prompts: &[Vec<u32>],
+        commands: &[Vec<u32>],
+        pad: u32,
+    ) -> Tensor<2> {
+        assert!(self.language_model.layers.len() >= 2, "the penultimate layer needs at least two layers");
+        let (out, layout) = self.teacher_forced(pixels, prompts, commands, pad, true);
+        let b = prompts.len();
+        let d = self.language_model.width();
+        let last: Vec<i64> = prompts
+            .iter()
+            .zip(commands)
+            .map(|(p, c)| (layout.image_tokens + p.len() + c.len() - 1) as i64)
+            .collect();
+        let last = Tensor::<2, Int>::from_data(TensorData::new(last, [b, 1]), &layout.device);
+        let penultimate = out.hidden_states[self.language_model.layers.len() - 1].clone(); // [b, s, d]
+        penultimate.gather(1, last.unsqueeze_dim::<3>(2).expand([b, 1, d])).reshape([b, d])
+    }
+
+    /// One prefix-LM pass over `[images; prompt; command; padding]` rows.
+    fn teacher_forced(
+        &self,
+        pixels: Tensor<5>,
+        prompts: &[Vec<u32>],
+        commands: &[Vec<u32>],
+        pad: u32,
+        keep_hidden_states: bool,
+    ) -> (BackboneOutput, Layout) {
         let b = prompts.len();
         assert_eq!(commands.len(), b, "one command per prompt");
         assert!(
@@ -114,17 +172,12 @@ impl Planner {
         );
         let device = pixels.device();
         let images = self.image_embeddings(pixels); // [b, c·n, d]
-        let [_, image_tokens, d] = images.dims();
+        let image_tokens = images.dims()[1];
         let text_len = prompts.iter().zip(commands).map(|(p, c)| p.len() + c.len()).max().unwrap_or(1);
-        let longest_command = commands.iter().map(Vec::len).max().unwrap_or(1);
         let mut ids = Vec::with_capacity(b * text_len);
-        let mut targets = Vec::with_capacity(b * longest_command);
         for (prompt, command) in prompts.iter().zip(commands) {
             let row: Vec<i64> = prompt.iter().chain(command).map(|&t| i64::from(t)).collect();
             ids.extend(row.iter().copied().chain(std::iter::repeat_n(i64::from(pad), text_len - row.len())));
-            // The token before command[j] predicts it; padding entries repeat the last one.
-            let first = image_tokens + prompt.len() - 1;
-            targets.extend((0..longest_command).map(|j| (first + j.min(command.len() - 1)) as i64));
         }
         let ids = Tensor::<2, Int>::from_data(TensorData::new(ids, [b, text_len]), &device);
         let x = Tensor::cat(vec![images, self.language_model.embed(ids)], 1); // [b, c·n + T, d]
@@ -132,12 +185,30 @@ impl Planner {
         let lengths: Vec<usize> =
             prompts.iter().zip(commands).map(|(p, c)| image_tokens + p.len() + c.len()).collect();
         let blocked = prefix_lm_mask(&prefixes, &lengths, image_tokens + text_len, &device);
-        let out = self
-            .language_model
-            .forward(BackboneInput::new(x).first_position(FIRST_POSITION).blocked(blocked));
-        let targets = Tensor::<2, Int>::from_data(TensorData::new(targets, [b, longest_command]), &device);
-        let predicting = out.last.gather(1, targets.unsqueeze_dim::<3>(2).expand([b, longest_command, d])); // [b, L, d]
-        self.language_model.logits(predicting)
+        let mut input = BackboneInput::new(x).first_position(FIRST_POSITION).blocked(blocked);
+        if keep_hidden_states {
+            input = input.keep_hidden_states();
+        }
+        let out = self.language_model.forward(input);
+        (out, Layout { image_tokens, device })
+    }
+
+    /// Planner-phase LoRA: adapters on q/k/v/o and gate/up/down of every decoder
+    /// layer; the vision tower, projector, embedding and norms are frozen.
+    pub fn with_lora(self, lora: &LoraConfig) -> Self {
+        let projections =
+            ParamGroup::from_regex(r"\.(q_proj|k_proj|v_proj|o_proj|gate_proj|up_proj|down_proj)\.weight$")
+                .expect("static pattern");
+        let mut language_model = self.language_model;
+        language_model.layers =
+            language_model.layers.apply_lora(Lora::new(lora.rank, lora.alpha).set_param_group(projections));
+        language_model.embed_tokens = language_model.embed_tokens.no_grad();
+        language_model.norm = language_model.norm.no_grad();
+        Self {
+            vision_tower: self.vision_tower.no_grad(),
+            multi_modal_projector: self.multi_modal_projector.no_grad(),
+            language_model,
+        }
     }
 
     /// Greedy generation of the next command with a KV cache, one observation; the
@@ -160,4 +231,10 @@ impl Planner {
         };
         self.language_model.generate_greedy(self.prompt_embeddings(pixels, prompt), &options)
     }
+}
+
+/// Where the text of a teacher-forced row starts, and the device it ran on.
+struct Layout {
+    image_tokens: usize,
+    device: Device,
 }

@@ -276,12 +276,25 @@ pub fn save_trainable(selector: &Selector, path: &Path) -> Result<(), ModelError
 /// Reads weights written by [`save_trainable`]; every trainable tensor must be there.
 pub fn load_trainable(selector: &mut Selector, path: &Path) -> Result<LoadReport, ModelError> {
     let store = SafetensorsStore::from_file(path).with_predicate(trainable_filter).allow_partial(true);
-    apply_selector(selector, store, path, is_trainable)
+    apply_store(selector, store, path, is_trainable)
 }
 
-/// Applies `store` to `selector`; every module path that `required` selects must be filled.
-fn apply_selector(
-    selector: &mut Selector,
+/// Writes every tensor of `module` (LoRA factors included) under its own module
+/// paths, in burn's layout: the format of training checkpoints.
+pub fn save_module<M: ModuleSnapshot>(module: &M, path: &Path) -> Result<(), ModelError> {
+    let mut store = SafetensorsStore::from_file(path).overwrite(true);
+    module.save_into(&mut store).map_err(|e| checkpoint_error(path, e))
+}
+
+/// Reads a file written by [`save_module`] into a module of the same structure;
+/// every tensor must be there and every tensor of the file must find its place.
+pub fn load_module<M: ModuleSnapshot + Clone>(module: &mut M, path: &Path) -> Result<LoadReport, ModelError> {
+    apply_store(module, SafetensorsStore::from_file(path), path, |_| true)
+}
+
+/// Applies `store` to `module`; every module path that `required` selects must be filled.
+fn apply_store<M: ModuleSnapshot + Clone>(
+    selector: &mut M,
     store: SafetensorsStore,
     path: &Path,
     required: fn(&str) -> bool,
@@ -301,7 +314,7 @@ fn apply_selector(
         return Err(checkpoint_error(
             path,
             format!(
-                "`{key}` has no place in this selector ({} such tensor(s); were adapters attached with `with_lora`?)",
+                "`{key}` has no place in this model ({} such tensor(s); were adapters attached with `with_lora`?)",
                 result.unused.len()
             ),
         ));
@@ -329,5 +342,5 @@ pub fn export_merged(selector: &Selector, path: &Path) -> Result<(), ModelError>
 
 /// Reads a file written by [`export_merged`] into a selector without adapters.
 pub fn load_merged(selector: &mut Selector, path: &Path) -> Result<LoadReport, ModelError> {
-    apply_selector(selector, SafetensorsStore::from_file(path), path, |_| true)
+    apply_store(selector, SafetensorsStore::from_file(path), path, |_| true)
 }

@@ -274,3 +274,54 @@ fn a_selector_built_on_a_planner_shares_its_frozen_weights() {
         planner.vision_tower.post_layernorm.gamma.val().unsqueeze()
     ));
 }
+
+#[test]
+fn teacher_forced_anchor_sources_match_generation() {
+    let device = Device::flex();
+    let preset = preset();
+    let planner = preset.planner_config().init(&device);
+    let image = preset.vision.image_size;
+    let prompts = [vec![2u32, 11, 12, 13], vec![2, 14, 15]];
+    let mut sources = Vec::new();
+    let mut commands = Vec::new();
+    for (i, prompt) in prompts.iter().enumerate() {
+        let pixels = uniform([1, preset.cameras, 3, image, image], 10 + i as u64, &device);
+        let ids = prompt.iter().map(|&t| i64::from(t)).collect::<Vec<_>>();
+        let ids = Tensor::from_data(TensorData::new(ids, [1, prompt.len()]), &device);
+        let generation = planner.generate(pixels, ids, 1, 6);
+        sources.push(generation.penultimate);
+        commands.push(generation.tokens);
+    }
+    let pixels = Tensor::cat(
+        (0..2).map(|i| uniform([1, preset.cameras, 3, image, image], 10 + i, &device)).collect(),
+        0,
+    );
+    let forced = planner.anchor_sources(pixels, &prompts, &commands, 0);
+    let diff = (forced - Tensor::cat(sources, 0)).abs().max().into_scalar::<f32>();
+    assert!(diff < 1e-4, "teacher-forced anchor sources differ from generation by {diff}");
+}
+
+#[test]
+fn planner_lora_trains_only_adapters() {
+    let device = Device::flex().autodiff();
+    let preset = preset();
+    let planner = preset.planner_config().init(&device).with_lora(&LoraConfig::new().with_rank(2));
+    struct Trainable(Vec<String>, Vec<String>);
+    impl ModuleVisitor for Trainable {
+        fn enter_module(&mut self, name: &str, _container: &str) {
+            self.1.push(name.to_owned());
+        }
+        fn exit_module(&mut self, _name: &str, _container: &str) {
+            self.1.pop();
+        }
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if param.val().is_require_grad() {
+                self.0.push(self.1.join("."));
+            }
+        }
+    }
+    let mut trainable = Trainable(Vec::new(), Vec::new());
+    planner.visit(&mut trainable);
+    assert!(!trainable.0.is_empty());
+    assert!(trainable.0.iter().all(|p| p.contains(".lora.")), "{:?}", trainable.0);
+}

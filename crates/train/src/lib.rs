@@ -1,4 +1,29 @@
-//! Training of the SparkVLA selector. So far this crate holds the objective, the
-//! paper's Algorithm 3 ([`loss::selector_loss`]).
+//! Training and offline evaluation of SparkVLA's planner and selector.
+//!
+//! - [`config`]: the run configuration (`[model]`, `[data]`, `[train]`), `--set` overrides.
+//! - [`trainer`]: the phases in order, the optimisation loop, resume, data parallelism.
+//! - [`phases`]: what the planner and selector phases compute; anchor sources.
+//! - [`loss`]: the stop-aware ranking loss (the paper's Algorithm 3).
+//! - [`optim`]: AdamW, parameter groups, schedules, global gradient clipping.
+//! - [`checkpoint`]: atomic checkpoints and the `last` pointer.
+//! - [`metrics`], [`plot`]: `metrics.jsonl`, loss curves and histograms as SVG.
+//! - [`offline`], [`evaluate`]: offline selector metrics on held-out labels.
+//! - [`batch`], [`corpus`]: samples to tensors; labels with their datasets.
 
+pub mod batch;
+pub mod checkpoint;
+pub mod config;
+pub mod corpus;
+pub mod error;
+pub mod evaluate;
 pub mod loss;
+pub mod metrics;
+pub mod offline;
+pub mod optim;
+pub mod phases;
+pub mod plot;
+pub mod trainer;
+
+pub use config::{Phase, RunConfig};
+pub use error::{Result, TrainError};
+pub use trainer::{Monitor, RunSummary, resume, train};

@@ -1,0 +1,104 @@
+//! From loaded decision samples to the tensors of one step: camera images, states,
+//! chunks, validity, command ids and planner prompts.
+
+use burn::tensor::{Bool, Device, Tensor, TensorData};
+use sparkvla_data::loader::{CameraImage, DecisionSample};
+use sparkvla_model::tokenizer::CommandTokenizer;
+
+use crate::error::{Result, TrainError};
+
+/// Camera images as the vision tower takes them: RGB8 scaled to `[-1, 1]`.
+///
+/// # Shapes
+/// - `images`: `b` rows of `c` images, each `[size, size, 3]` → `[b, c, 3, size, size]`
+pub fn pixels(rows: &[&[CameraImage]], cameras: usize, size: usize, device: &Device) -> Result<Tensor<5>> {
+    let b = rows.len();
+    let mut values = Vec::with_capacity(b * cameras * 3 * size * size);
+    for images in rows {
+        if images.len() != cameras {
+            return Err(TrainError::config(
+                "model.cameras",
+                format!("the model takes {cameras} cameras, a sample has {}", images.len()),
+            ));
+        }
+        for image in *images {
+            if image.width as usize != size || image.height as usize != size {
+                return Err(TrainError::config(
+                    "model.vision.image_size",
+                    format!(
+                        "the model takes {size}×{size} images, camera `{}` is {}×{}",
+                        image.camera, image.width, image.height
+                    ),
+                ));
+            }
+            for channel in 0..3 {
+                values.extend(image.rgb.iter().skip(channel).step_by(3).map(|&v| f32::from(v) / 127.5 - 1.0));
+            }
+        }
+    }
+    Ok(Tensor::from_data(TensorData::new(values, [b, cameras, 3, size, size]), device))
+}
+
+/// Rows of equal width as one float tensor `[rows.len(), width]`.
+pub fn matrix(rows: &[&[f32]], width: usize, device: &Device) -> Tensor<2> {
+    let values: Vec<f32> = rows.iter().flat_map(|row| row.iter().copied()).collect();
+    Tensor::from_data(TensorData::new(values, [rows.len(), width]), device)
+}
+
+/// The selector tensors of a batch besides images and anchors.
+#[derive(Debug)]
+pub struct DecisionTensors {
+    /// `[b, d_s]`.
+    pub state: Tensor<2>,
+    /// `[b, H, d_a]`.
+    pub actions: Tensor<3>,
+    /// `v_0 … v_H`: `[b, H + 1]`.
+    pub valid: Tensor<2, Bool>,
+    /// Ids of each sample's command, `<eos>` last.
+    pub commands: Vec<Vec<u32>>,
+}
+
+/// Builds [`DecisionTensors`]; `horizon`, `state_dim`, `action_dim` are the model's.
+pub fn decision_tensors(
+    samples: &[DecisionSample],
+    tokenizer: &CommandTokenizer,
+    (horizon, state_dim, action_dim): (usize, usize, usize),
+    device: &Device,
+) -> Result<DecisionTensors> {
+    let b = samples.len();
+    let mut valid: Vec<bool> = Vec::with_capacity(b * (horizon + 1));
+    let mut commands = Vec::with_capacity(b);
+    for sample in samples {
+        if sample.state.len() != state_dim || sample.chunk.len() != horizon * action_dim {
+            return Err(TrainError::config(
+                "model.state_dim / model.action_dim",
+                format!(
+                    "the model takes states of {state_dim} and chunks of {horizon}×{action_dim}; {} has {} and {}",
+                    sample.sample.sample_id,
+                    sample.state.len(),
+                    sample.chunk.len()
+                ),
+            ));
+        }
+        valid.extend(&sample.labels.valid);
+        commands.push(tokenizer.command(&sample.command)?);
+    }
+    let states: Vec<&[f32]> = samples.iter().map(|s| s.state.as_slice()).collect();
+    let chunks: Vec<&[f32]> = samples.iter().map(|s| s.chunk.as_slice()).collect();
+    Ok(DecisionTensors {
+        state: matrix(&states, state_dim, device),
+        actions: matrix(&chunks, horizon * action_dim, device).reshape([b, horizon, action_dim]),
+        valid: Tensor::from_data(TensorData::new(valid, [b, horizon + 1]), device),
+        commands,
+    })
+}
+
+/// The planner's prompt for the subtask a sample belongs to, at its onset frame:
+/// instruction, the commands so far, and the onset state.
+pub fn onset_prompt(
+    sample: &DecisionSample,
+    tokenizer: &CommandTokenizer,
+    state_bins: usize,
+) -> Result<Vec<u32>> {
+    Ok(tokenizer.prompt(&sample.instruction, &sample.history, &sample.onset.state, state_bins)?)
+}

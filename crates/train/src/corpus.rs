@@ -1,0 +1,102 @@
+//! A label set with the datasets it was built from, checked against the model preset
+//! before any compute.
+
+use std::path::Path;
+
+use sparkvla_data::Dataset;
+use sparkvla_data::SampleId;
+use sparkvla_data::labels::{LabelSet, Priorities};
+use sparkvla_data::loader::{DecisionLoader, DecisionSample, LoaderConfig};
+use sparkvla_model::ModelPreset;
+
+use crate::error::{Result, TrainError};
+
+/// Labels and their datasets.
+#[derive(Debug)]
+pub struct Corpus {
+    /// The label set.
+    pub labels: LabelSet,
+    /// Datasets by `dataset_index`.
+    pub datasets: Vec<Dataset>,
+}
+
+impl Corpus {
+    /// Opens the label set in `dir` and every dataset its manifest names, and checks
+    /// horizon, widths, cameras and image size against `preset`.
+    pub fn open(dir: &Path, preset: &ModelPreset) -> Result<Self> {
+        if !dir.join("labels.json").is_file() {
+            return Err(TrainError::config(
+                dir,
+                "is not a label directory (no labels.json); build one with `sparkvla labels build`",
+            ));
+        }
+        let labels = LabelSet::read(dir)?;
+        let horizon = labels.manifest.config.horizon;
+        if horizon != preset.horizon {
+            return Err(TrainError::config(
+                dir,
+                format!(
+                    "the labels were built with horizon {horizon}, the model's `model.horizon` is {}; rebuild the labels or change the preset",
+                    preset.horizon
+                ),
+            ));
+        }
+        let mut datasets = Vec::with_capacity(labels.manifest.datasets.len());
+        for summary in &labels.manifest.datasets {
+            let dataset = Dataset::open(&summary.path)?;
+            let mismatch = |field: &str, expected: usize, found: usize| {
+                TrainError::config(
+                    dataset.root(),
+                    format!("has {found} for `model.{field}`, the preset has {expected}"),
+                )
+            };
+            if dataset.state_dim() != preset.state_dim {
+                return Err(mismatch("state_dim", preset.state_dim, dataset.state_dim()));
+            }
+            if dataset.action_dim() != preset.action_dim {
+                return Err(mismatch("action_dim", preset.action_dim, dataset.action_dim()));
+            }
+            if dataset.cameras().len() != preset.cameras {
+                return Err(mismatch("cameras", preset.cameras, dataset.cameras().len()));
+            }
+            for camera in dataset.cameras() {
+                let shape = dataset.info().features.get(camera).map(|f| f.shape.clone()).unwrap_or_default();
+                let size = preset.vision.image_size;
+                if shape.len() < 2 || shape[0] != size || shape[1] != size {
+                    return Err(TrainError::config(
+                        dataset.root(),
+                        format!(
+                            "camera `{camera}` has shape {shape:?}, the preset's `model.vision.image_size` is {size}"
+                        ),
+                    ));
+                }
+            }
+            datasets.push(dataset);
+        }
+        if labels.table.is_empty() {
+            return Err(TrainError::config(dir, "holds no decision samples"));
+        }
+        Ok(Self { labels, datasets })
+    }
+
+    /// A loader over the corpus.
+    pub fn loader(&self, episode_cache: usize) -> Result<DecisionLoader<'_>> {
+        Ok(DecisionLoader::new(
+            &self.datasets,
+            &self.labels,
+            LoaderConfig { episode_cache, ..LoaderConfig::default() },
+        )?)
+    }
+
+    /// `count` sample ids spread evenly over the table (all of them when fewer).
+    pub fn spread(&self, count: usize) -> Vec<SampleId> {
+        let n = self.labels.table.len();
+        let count = count.min(n).max(1);
+        (0..count).map(|i| SampleId(self.labels.table.sample_id[i * n / count])).collect()
+    }
+}
+
+/// Labels against the annotated boundary (`Δ = 0`), as offline evaluation scores them.
+pub fn unjittered(sample: &DecisionSample, corpus: &Corpus) -> Priorities {
+    sample.sample.priorities(&corpus.labels.manifest.config, 0, Some(0))
+}

@@ -1,0 +1,202 @@
+//! Offline metrics of the selector on held-out labels (DESIGN §7): stop accuracy,
+//! precision, recall and F1, pairwise ranking accuracy, covering rate, overshoot
+//! and the histogram of chosen candidates.
+
+use serde::{Deserialize, Serialize};
+use sparkvla_data::labels::Priorities;
+use sparkvla_model::{Decision, decide};
+
+/// Running sums over decisions.
+#[derive(Clone, Debug)]
+pub struct OfflineAccumulator {
+    horizon: usize,
+    samples: u64,
+    stop_positive: u64,
+    true_stop: u64,
+    false_stop: u64,
+    missed_stop: u64,
+    correct: u64,
+    pairs: u64,
+    ordered_pairs: u64,
+    before_boundary: u64,
+    covering: u64,
+    overshoot: u64,
+    histogram: Vec<u64>,
+}
+
+/// The offline metrics of a label set.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct OfflineMetrics {
+    /// Decision samples scored.
+    pub samples: u64,
+    /// Share of samples where the argmax is STOP exactly when `y_stop = 1`.
+    pub stop_accuracy: f64,
+    /// Share of the larger `y_stop` class: the stop accuracy of a constant answer.
+    pub majority_rate: f64,
+    /// Share of samples with `y_stop = 1`.
+    pub stop_positive_rate: f64,
+    /// Of the samples where STOP was chosen, the share with `y_stop = 1`.
+    pub stop_precision: f64,
+    /// Of the samples with `y_stop = 1`, the share where STOP was chosen.
+    pub stop_recall: f64,
+    /// Harmonic mean of stop precision and recall.
+    pub stop_f1: f64,
+    /// Share of the label pairs `(i, j)` (Algorithm 1's `P`) the scores order as `ρ` does.
+    pub pairwise_accuracy: f64,
+    /// Samples before a boundary that falls inside the chunk (`y_stop = 0`, `1 ≤ n* ≤ H`).
+    pub before_boundary: u64,
+    /// Of those, the share where the chosen prefix reaches the boundary (`n ≥ n*`).
+    pub covering_rate: f64,
+    /// Of the covering decisions, the mean of `n − n*`: actions past the boundary.
+    pub mean_overshoot: f64,
+    /// Chosen candidates: index 0 is STOP, index `n` prefix `n`.
+    pub prefix_histogram: Vec<u64>,
+}
+
+impl OfflineAccumulator {
+    /// An empty accumulator for horizon `H`.
+    pub fn new(horizon: usize) -> Self {
+        Self {
+            horizon,
+            samples: 0,
+            stop_positive: 0,
+            true_stop: 0,
+            false_stop: 0,
+            missed_stop: 0,
+            correct: 0,
+            pairs: 0,
+            ordered_pairs: 0,
+            before_boundary: 0,
+            covering: 0,
+            overshoot: 0,
+            histogram: vec![0; horizon + 1],
+        }
+    }
+
+    /// Adds one decision: the scores `s_0..s_H` and the sample's labels.
+    pub fn add(&mut self, scores: &[f32], labels: &Priorities) {
+        assert_eq!(scores.len(), self.horizon + 1, "one score per candidate");
+        let decision = decide(scores, &labels.valid);
+        let chosen = match decision {
+            Decision::Stop => 0,
+            Decision::Prefix(n) => n,
+        };
+        self.samples += 1;
+        self.histogram[chosen] += 1;
+        let y = labels.targets.y_stop;
+        let stopped = chosen == 0;
+        self.stop_positive += u64::from(y);
+        self.correct += u64::from(stopped == y);
+        self.true_stop += u64::from(stopped && y);
+        self.false_stop += u64::from(stopped && !y);
+        self.missed_stop += u64::from(!stopped && y);
+        for (i, j, i_first) in labels.pairs() {
+            self.pairs += 1;
+            self.ordered_pairs += u64::from((scores[i] > scores[j]) == i_first && scores[i] != scores[j]);
+        }
+        if let (false, Some(n_star)) = (y, labels.targets.n_star)
+            && (1..=self.horizon as i64).contains(&n_star)
+        {
+            self.before_boundary += 1;
+            if chosen as i64 >= n_star {
+                self.covering += 1;
+                self.overshoot += (chosen as i64 - n_star) as u64;
+            }
+        }
+    }
+
+    /// The metrics so far.
+    pub fn finish(&self) -> OfflineMetrics {
+        let ratio = |a: u64, b: u64| if b == 0 { 0.0 } else { a as f64 / b as f64 };
+        let precision = ratio(self.true_stop, self.true_stop + self.false_stop);
+        let recall = ratio(self.true_stop, self.true_stop + self.missed_stop);
+        let positive_rate = ratio(self.stop_positive, self.samples);
+        OfflineMetrics {
+            samples: self.samples,
+            stop_accuracy: ratio(self.correct, self.samples),
+            majority_rate: positive_rate.max(1.0 - positive_rate),
+            stop_positive_rate: positive_rate,
+            stop_precision: precision,
+            stop_recall: recall,
+            stop_f1: if precision + recall > 0.0 {
+                2.0 * precision * recall / (precision + recall)
+            } else {
+                0.0
+            },
+            pairwise_accuracy: ratio(self.ordered_pairs, self.pairs),
+            before_boundary: self.before_boundary,
+            covering_rate: ratio(self.covering, self.before_boundary),
+            mean_overshoot: ratio(self.overshoot, self.covering),
+            prefix_histogram: self.histogram.clone(),
+        }
+    }
+}
+
+impl OfflineMetrics {
+    /// A Markdown table of the metrics.
+    pub fn markdown(&self) -> String {
+        let pct = |v: f64| format!("{:.1} %", 100.0 * v);
+        let rows = [
+            ("decision samples", self.samples.to_string()),
+            ("Stop Acc.", pct(self.stop_accuracy)),
+            ("majority-class rate", pct(self.majority_rate)),
+            ("stop-positive share", pct(self.stop_positive_rate)),
+            ("stop precision", pct(self.stop_precision)),
+            ("stop recall", pct(self.stop_recall)),
+            ("stop F1", pct(self.stop_f1)),
+            ("pairwise ranking accuracy", pct(self.pairwise_accuracy)),
+            ("covering rate (n ≥ n* before the boundary)", pct(self.covering_rate)),
+            ("samples before an in-chunk boundary", self.before_boundary.to_string()),
+            ("mean overshoot n − n* (covering decisions)", format!("{:.2} actions", self.mean_overshoot)),
+        ];
+        let mut text = String::from("| metric | value |\n|---|---|\n");
+        for (name, value) in rows {
+            text.push_str(&format!("| {name} | {value} |\n"));
+        }
+        text
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use sparkvla_data::labels::{DecisionPoint, LabelConfig};
+
+    fn labels(t: i64, tau: i64) -> Priorities {
+        let config = LabelConfig { horizon: 4, ..LabelConfig::default() };
+        Priorities::assign(DecisionPoint { t, episode_length: 100, tau: Some(tau) }, 0, &config)
+    }
+
+    #[test]
+    fn stop_and_covering_are_counted_against_the_labels() {
+        let mut acc = OfflineAccumulator::new(4);
+        // Boundary in 2 actions; prefix 3 covers it with overshoot 1.
+        acc.add(&[0.0, 0.1, 0.2, 0.9, 0.3], &labels(10, 12));
+        // Past the boundary; STOP is right.
+        acc.add(&[5.0, 0.1, 0.2, 0.3, 0.4], &labels(13, 12));
+        // Before the boundary, STOP is wrong.
+        acc.add(&[5.0, 0.1, 0.2, 0.3, 0.4], &labels(11, 12));
+        let m = acc.finish();
+        assert_eq!(m.samples, 3);
+        assert!((m.stop_accuracy - 2.0 / 3.0).abs() < 1e-12);
+        assert_eq!((m.stop_precision, m.stop_recall), (0.5, 1.0));
+        assert_eq!(m.before_boundary, 2);
+        assert_eq!(m.covering_rate, 0.5);
+        assert_eq!(m.mean_overshoot, 1.0);
+        assert_eq!(m.prefix_histogram, vec![2, 0, 0, 1, 0]);
+        assert!((m.majority_rate - 2.0 / 3.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn scores_ordered_as_the_priorities_rank_every_pair_right() {
+        let p = labels(10, 12);
+        let scores: Vec<f32> = p.rho.iter().map(|&r| r as f32).collect();
+        let mut acc = OfflineAccumulator::new(4);
+        acc.add(&scores, &p);
+        assert_eq!(acc.finish().pairwise_accuracy, 1.0);
+        let reversed: Vec<f32> = scores.iter().map(|s| -s).collect();
+        let mut acc = OfflineAccumulator::new(4);
+        acc.add(&reversed, &p);
+        assert_eq!(acc.finish().pairwise_accuracy, 0.0);
+    }
+}

@@ -1,0 +1,214 @@
+//! Optimisation pieces the trainer composes: AdamW with PyTorch's constants,
+//! parameter-group learning rates, warm-up schedules, **global** gradient-norm
+//! clipping, and parameter ids that survive a restart.
+
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamGroup, ParamId};
+use burn::optim::lr_scheduler::module_lr_scheduler::{ModuleLearningRate, ModuleLrScheduler};
+use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
+use burn::tensor::Tensor;
+
+use crate::config::{Optimization, ScheduleKind, SelectorRates};
+
+/// AdamW as PyTorch defines it: β = (0.9, 0.999), ε = 1e-8 (burn's default is 1e-5),
+/// decoupled weight decay.
+pub fn adamw(weight_decay: f64) -> ModuleOptimizer {
+    AdamWConfig::new()
+        .with_beta_1(0.9)
+        .with_beta_2(0.999)
+        .with_epsilon(1e-8)
+        .with_weight_decay(weight_decay as f32)
+        .init()
+}
+
+/// Multiplier of the peak learning rates at optimizer step `step` (0-based): linear
+/// warm-up over `warmup` steps, then constant or half a cosine to zero at the end.
+pub fn schedule_factor(optimization: &Optimization, step: u64) -> f64 {
+    let Optimization { steps, warmup, schedule, .. } = *optimization;
+    if step < warmup {
+        return (step + 1) as f64 / warmup as f64;
+    }
+    match schedule {
+        ScheduleKind::Constant => 1.0,
+        ScheduleKind::Cosine => {
+            let span = (steps - warmup).max(1) as f64;
+            let progress = ((step - warmup) as f64 / span).min(1.0);
+            0.5 * (1.0 + (std::f64::consts::PI * progress).cos())
+        }
+    }
+}
+
+/// Selector parameter groups, by module path (see `Selector`'s fields).
+pub mod groups {
+    /// LoRA factors of the context layers.
+    pub const LORA: &str = r"\.lora\.";
+    /// The coordinate module: everything of `pruning` but `W_v`.
+    pub const COORDINATES: &str = r"^pruning\.(queries|anchor_proj|q_proj|k_proj|v_proj|out_proj|coord_mlp)";
+}
+
+/// The selector's learning rates at one step: heads by default, LoRA and the
+/// coordinate module by path.
+pub fn selector_rates(rates: &SelectorRates, factor: f64) -> ModuleLearningRate {
+    let group = |pattern: &str| ParamGroup::from_regex(pattern).expect("static pattern");
+    ModuleLrScheduler::new(rates.heads * factor)
+        .with_group(group(groups::LORA), rates.lora * factor)
+        .with_group(group(groups::COORDINATES), rates.coordinates * factor)
+        .step()
+}
+
+/// Gives every parameter an id derived from its module path, so a rebuilt model
+/// (on resume, or in another process) pairs with a saved optimizer state.
+pub fn stable_param_ids<M: Module>(module: M) -> M {
+    struct Ids(Vec<String>);
+    impl ModuleMapper for Ids {
+        fn enter_module(&mut self, name: &str, _container: &str) {
+            self.0.push(name.to_owned());
+        }
+        fn exit_module(&mut self, _name: &str, _container: &str) {
+            self.0.pop();
+        }
+        fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            let (_, tensor, mapper) = param.consume();
+            Param::from_mapped_value(ParamId::from(path_id(&self.0.join("."))), tensor, mapper)
+        }
+    }
+    module.map(&mut Ids(Vec::new()))
+}
+
+/// FNV-1a of the path, a fixed function across builds and platforms.
+fn path_id(path: &str) -> u64 {
+    path.bytes()
+        .fold(0xcbf2_9ce4_8422_2325, |hash, byte| (hash ^ u64::from(byte)).wrapping_mul(0x0100_0000_01b3))
+}
+
+/// The L2 norm over every gradient of `module`'s parameters, as one number.
+pub fn global_grad_norm<M: Module>(module: &M, grads: &GradientsParams) -> f64 {
+    struct Norm<'a> {
+        grads: &'a GradientsParams,
+        squares: Vec<Tensor<1>>,
+    }
+    impl ModuleVisitor for Norm<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if let Some(grad) = self.grads.get::<D>(param.id) {
+                self.squares.push(grad.square().sum());
+            }
+        }
+    }
+    let mut norm = Norm { grads, squares: Vec::new() };
+    module.visit(&mut norm);
+    if norm.squares.is_empty() {
+        return 0.0;
+    }
+    // One transfer for the whole sum, in f64 on the host side of the last add.
+    let total = Tensor::cat(norm.squares, 0).sum().into_scalar::<f32>();
+    f64::from(total).sqrt()
+}
+
+/// Scales every gradient by `scale`.
+pub fn scale_grads<M: Module>(module: &M, grads: &mut GradientsParams, scale: f64) {
+    struct Scale<'a> {
+        grads: &'a mut GradientsParams,
+        scale: f64,
+    }
+    impl ModuleVisitor for Scale<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if let Some(grad) = self.grads.remove::<D>(param.id) {
+                self.grads.register(param.id, grad.mul_scalar(self.scale));
+            }
+        }
+    }
+    module.visit(&mut Scale { grads, scale });
+}
+
+/// Adds `more` into `sum`, parameter by parameter (gradient accumulation).
+pub fn add_grads<M: Module>(module: &M, sum: &mut GradientsParams, mut more: GradientsParams) {
+    struct Add<'a> {
+        sum: &'a mut GradientsParams,
+        more: &'a mut GradientsParams,
+    }
+    impl ModuleVisitor for Add<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if let Some(extra) = self.more.remove::<D>(param.id) {
+                let total = match self.sum.remove::<D>(param.id) {
+                    Some(grad) => grad + extra,
+                    None => extra,
+                };
+                self.sum.register(param.id, total);
+            }
+        }
+    }
+    module.visit(&mut Add { sum, more: &mut more });
+}
+
+/// Clips the gradients to a global norm of `max_norm` (PyTorch's
+/// `clip_grad_norm_`: scale by `max_norm / (norm + 1e-6)` when above). Returns the
+/// norm before clipping.
+pub fn clip_global_norm<M: Module>(module: &M, grads: &mut GradientsParams, max_norm: f64) -> f64 {
+    let norm = global_grad_norm(module, grads);
+    if max_norm > 0.0 && norm.is_finite() && norm > max_norm {
+        scale_grads(module, grads, max_norm / (norm + 1e-6));
+    }
+    norm
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::nn::{Linear, LinearConfig};
+    use burn::tensor::{Device, TensorData};
+
+    #[derive(Module, Debug)]
+    struct Two {
+        a: Linear,
+        b: Linear,
+    }
+
+    fn two(device: &Device) -> Two {
+        Two { a: LinearConfig::new(3, 2).init(device), b: LinearConfig::new(2, 1).init(device) }
+    }
+
+    #[test]
+    fn global_clipping_scales_all_tensors_by_one_factor() {
+        let device = Device::flex().autodiff();
+        let model = two(&device);
+        let x = Tensor::<2>::from_data(TensorData::new(vec![10.0f32, -20.0, 30.0], [1, 3]), &device);
+        let loss = model.b.forward(model.a.forward(x)).sum() * 100.0;
+        let mut grads = GradientsParams::from_grads(loss.backward(), &model);
+        let before: Vec<f32> = grads.get::<2>(model.a.weight.id).unwrap().to_data().try_to_vec().unwrap();
+        let norm = clip_global_norm(&model, &mut grads, 1.0);
+        assert!(norm > 1.0);
+        let after_norm = global_grad_norm(&model, &grads);
+        assert!((after_norm - 1.0).abs() < 1e-4, "clipped norm {after_norm}");
+        let after: Vec<f32> = grads.get::<2>(model.a.weight.id).unwrap().to_data().try_to_vec().unwrap();
+        let factor = (1.0 / (norm + 1e-6)) as f32;
+        for (b, a) in before.iter().zip(&after) {
+            assert!((b * factor - a).abs() <= 1e-5 * b.abs().max(1.0), "{b} * {factor} != {a}");
+        }
+    }
+
+    #[test]
+    fn stable_ids_are_a_function_of_the_path() {
+        let device = Device::flex();
+        let (one, other) = (stable_param_ids(two(&device)), stable_param_ids(two(&device)));
+        assert_eq!(one.a.weight.id, other.a.weight.id);
+        assert_ne!(one.a.weight.id, one.b.weight.id);
+    }
+
+    #[test]
+    fn warm_up_then_cosine_to_zero() {
+        let o = Optimization {
+            steps: 10,
+            batch: 1,
+            accumulation: 1,
+            warmup: 2,
+            schedule: ScheduleKind::Cosine,
+            weight_decay: 0.0,
+            clip_norm: 0.0,
+        };
+        assert_eq!(schedule_factor(&o, 0), 0.5);
+        assert_eq!(schedule_factor(&o, 1), 1.0);
+        assert_eq!(schedule_factor(&o, 2), 1.0);
+        assert!(schedule_factor(&o, 9) < 0.05);
+        let constant = Optimization { schedule: ScheduleKind::Constant, ..o };
+        assert_eq!(schedule_factor(&constant, 9), 1.0);
+    }
+}

@@ -1,0 +1,519 @@
+//! The two phases: the planner's next-token cross-entropy on subtask commands, and
+//! the selector's stop-aware ranking loss on top of the frozen planner.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use burn::module::Module;
+use burn::optim::lr_scheduler::module_lr_scheduler::ModuleLearningRate;
+use burn::tensor::activation::log_softmax;
+use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
+use sparkvla_data::SampleId;
+use sparkvla_data::loader::DecisionSample;
+use sparkvla_model::context::Commands;
+use sparkvla_model::planner::{Planner, PlannerConfig};
+use sparkvla_model::tokenizer::CommandTokenizer;
+use sparkvla_model::weights::{load_module, load_planner, load_trainable, save_module, save_trainable};
+use sparkvla_model::{ModelPreset, Selector, SelectorConfig, SelectorInput};
+
+use crate::batch::{decision_tensors, onset_prompt, pixels};
+use crate::checkpoint::{self, TrainerState};
+use crate::config::{Phase, PlannerMode, RunConfig};
+use crate::corpus::{Corpus, unjittered};
+use crate::error::{Result, TrainError};
+use crate::loss::{SelectorTargets, selector_loss};
+use crate::offline::{OfflineAccumulator, OfflineMetrics};
+use crate::optim::{selector_rates, stable_param_ids};
+use crate::trainer::{PhaseContext, PhaseModel, StepLoss, TOKENIZER, for_each_batch};
+
+type Metrics = serde_json::Map<String, serde_json::Value>;
+
+/// The planner phase.
+#[derive(Debug)]
+pub struct PlannerPhaseModel<'a> {
+    config: &'a RunConfig,
+    planner: PlannerConfig,
+    tokenizer: &'a CommandTokenizer,
+    validation: Option<(&'a Corpus, Vec<SampleId>)>,
+    batch: usize,
+}
+
+impl<'a> PlannerPhaseModel<'a> {
+    /// Checks the phase's inputs.
+    pub fn prepare(context: &PhaseContext<'a>) -> Result<Self> {
+        let config = context.config;
+        let init = &config.train.planner.init;
+        if init != "scratch" && !Path::new(init).is_file() {
+            return Err(TrainError::config(
+                "train.planner.init",
+                format!("{init} is neither `scratch` nor a safetensors file"),
+            ));
+        }
+        Ok(Self {
+            config,
+            planner: config.model.planner_config(),
+            tokenizer: context.tokenizer,
+            validation: context.validation.map(|v| (v, v.spread(config.train.validation_samples))),
+            batch: context.optimization().batch / context.optimization().accumulation,
+        })
+    }
+
+    fn structure(&self, device: &Device) -> Planner {
+        let planner = self.planner.init(device);
+        match self.config.train.planner.mode {
+            PlannerMode::Full => planner,
+            PlannerMode::Lora => planner.with_lora(&self.config.model.lora),
+        }
+    }
+
+    /// Teacher-forced cross-entropy, token accuracy and per-row exact match.
+    fn forward(
+        &self,
+        model: &Planner,
+        samples: &[DecisionSample],
+        device: &Device,
+    ) -> Result<(Tensor<1>, Tensor<1>, Vec<bool>)> {
+        let onsets: Vec<_> = samples.iter().map(|s| s.onset.images.as_slice()).collect();
+        let pixels = pixels(&onsets, self.config.model.cameras, self.config.model.vision.image_size, device)?;
+        let bins = self.config.model.planner.state_bins;
+        let prompts =
+            samples.iter().map(|s| onset_prompt(s, self.tokenizer, bins)).collect::<Result<Vec<_>>>()?;
+        let commands =
+            samples.iter().map(|s| self.tokenizer.command(&s.command)).collect::<Result<Vec<_>, _>>()?;
+        let logits = model.command_logits(pixels, &prompts, &commands, self.tokenizer.pad); // [b, L, V]
+        let [b, l, _] = logits.dims();
+        let mut targets = Vec::with_capacity(b * l);
+        let mut mask = Vec::with_capacity(b * l);
+        for command in &commands {
+            for j in 0..l {
+                targets.push(i64::from(command.get(j).copied().unwrap_or(self.tokenizer.pad)));
+                mask.push(if j < command.len() { 1.0f32 } else { 0.0 });
+            }
+        }
+        let targets = Tensor::<2, Int>::from_data(TensorData::new(targets, [b, l]), device);
+        let mask = Tensor::<2>::from_data(TensorData::new(mask, [b, l]), device);
+        let log_p =
+            log_softmax(logits.clone(), 2).gather(2, targets.clone().unsqueeze_dim(2)).reshape([b, l]);
+        let count = mask.clone().sum();
+        let loss = -(log_p * mask.clone()).sum() / count.clone();
+        let hits = logits.argmax(2).reshape([b, l]).equal(targets).float() * mask.clone();
+        let accuracy = hits.clone().sum() / count;
+        let per_row: Vec<f32> =
+            (hits - mask).sum_dim(1).into_data().convert::<f32>().try_to_vec::<f32>().expect("f32");
+        Ok((loss, accuracy, per_row.iter().map(|&missed| missed == 0.0).collect()))
+    }
+}
+
+impl PhaseModel for PlannerPhaseModel<'_> {
+    type Model = Planner;
+
+    fn initial(&self, device: &Device) -> Result<Planner> {
+        let mut planner = self.planner.init(device);
+        let init = &self.config.train.planner.init;
+        if init != "scratch" {
+            load_planner(&mut planner, Path::new(init))?;
+        }
+        let planner = match self.config.train.planner.mode {
+            PlannerMode::Full => planner,
+            PlannerMode::Lora => planner.with_lora(&self.config.model.lora),
+        };
+        Ok(stable_param_ids(planner))
+    }
+
+    fn load(&self, device: &Device, weights: &Path) -> Result<Planner> {
+        let mut planner = self.structure(device);
+        load_module(&mut planner, weights)?;
+        Ok(stable_param_ids(planner))
+    }
+
+    fn save(&self, model: &Planner, weights: &Path) -> Result<()> {
+        Ok(save_module(model, weights)?)
+    }
+
+    fn rates(&self, factor: f64) -> (ModuleLearningRate, f64) {
+        let lr = self.config.train.planner.lr * factor;
+        (lr.into(), lr)
+    }
+
+    fn loss(&self, model: &Planner, samples: &[DecisionSample], device: &Device) -> Result<StepLoss> {
+        let (loss, accuracy, _) = self.forward(model, samples, device)?;
+        Ok(StepLoss { total: loss, parts: vec![("token_accuracy", accuracy)] })
+    }
+
+    fn validate(&self, model: &Planner, device: &Device) -> Result<Option<Metrics>> {
+        let Some((corpus, ids)) = &self.validation else { return Ok(None) };
+        let device = device.clone().inner();
+        let loader = corpus.loader(self.config.data.episode_cache)?;
+        let (mut loss, mut accuracy, mut exact, mut rows) = (0.0, 0.0, 0usize, 0usize);
+        for_each_batch(&loader, ids, self.batch, |samples| {
+            let n = samples.len();
+            let (l, a, matched) = self.forward(model, &samples, &device)?;
+            loss += f64::from(l.into_scalar::<f32>()) * n as f64;
+            accuracy += f64::from(a.into_scalar::<f32>()) * n as f64;
+            exact += matched.iter().filter(|&&m| m).count();
+            rows += n;
+            Ok(())
+        })?;
+        let rows = rows.max(1) as f64;
+        let mut metrics = Metrics::new();
+        metrics.insert("loss".into(), (loss / rows).into());
+        metrics.insert("token_accuracy".into(), (accuracy / rows).into());
+        metrics.insert("command_exact_match".into(), (exact as f64 / rows).into());
+        metrics.insert("samples".into(), (rows as u64).into());
+        Ok(Some(metrics))
+    }
+
+    fn annotate(&self, _state: &mut TrainerState) {}
+
+    fn describe(&self, model: &Planner) -> String {
+        describe(model, self.config)
+    }
+}
+
+/// Raw anchor sources `α̂` of every segment of a corpus: the frozen planner's
+/// penultimate state at the end of the annotated command, from the segment's onset.
+#[derive(Debug, Clone, Default)]
+pub struct AnchorSources {
+    width: usize,
+    by_segment: HashMap<(u32, i64, i64), Vec<f32>>,
+}
+
+impl AnchorSources {
+    /// Runs the planner once per segment of `corpus` on `device` (plain), in batches.
+    pub fn compute(
+        planner: &Planner,
+        corpus: &Corpus,
+        tokenizer: &CommandTokenizer,
+        preset: &ModelPreset,
+        batch: usize,
+        episode_cache: usize,
+        device: &Device,
+    ) -> Result<Self> {
+        let table = &corpus.labels.table;
+        let mut firsts: HashMap<(u32, i64, i64), SampleId> = HashMap::new();
+        for row in 0..table.len() {
+            let key = (table.dataset_index[row], table.episode_index[row], table.segment_index[row]);
+            firsts.entry(key).or_insert(SampleId(table.sample_id[row]));
+        }
+        let mut ids: Vec<SampleId> = firsts.into_values().collect();
+        ids.sort_unstable_by_key(|id| id.0);
+        let loader = corpus.loader(episode_cache)?;
+        let width = preset.backbone.hidden_size;
+        let mut by_segment = HashMap::new();
+        for_each_batch(&loader, &ids, batch, |samples| {
+            let onsets: Vec<_> = samples.iter().map(|s| s.onset.images.as_slice()).collect();
+            let pixels = pixels(&onsets, preset.cameras, preset.vision.image_size, device)?;
+            let prompts = samples
+                .iter()
+                .map(|s| onset_prompt(s, tokenizer, preset.planner.state_bins))
+                .collect::<Result<Vec<_>>>()?;
+            let commands =
+                samples.iter().map(|s| tokenizer.command(&s.command)).collect::<Result<Vec<_>, _>>()?;
+            let sources = planner.anchor_sources(pixels, &prompts, &commands, tokenizer.pad);
+            let values: Vec<f32> = sources.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32");
+            for (sample, row) in samples.iter().zip(values.chunks(width)) {
+                let s = &sample.sample;
+                by_segment.insert(
+                    (s.dataset_index.get(), s.episode_index.get(), s.segment_index.get()),
+                    row.to_vec(),
+                );
+            }
+            Ok(())
+        })?;
+        Ok(Self { width, by_segment })
+    }
+
+    /// The anchor pools of a batch: each sample's subtasks so far, in order.
+    ///
+    /// # Shapes
+    /// - output: `[b, k_max, d]` right-padded, and each row's length
+    pub fn pools(&self, samples: &[DecisionSample], device: &Device) -> Result<(Tensor<3>, Vec<usize>)> {
+        let lengths: Vec<usize> = samples.iter().map(|s| s.sample.segment_index.get() as usize + 1).collect();
+        let longest = lengths.iter().copied().max().unwrap_or(1);
+        let mut values = Vec::with_capacity(samples.len() * longest * self.width);
+        for (sample, &k) in samples.iter().zip(&lengths) {
+            let s = &sample.sample;
+            for j in 0..longest {
+                if j < k {
+                    let key = (s.dataset_index.get(), s.episode_index.get(), j as i64);
+                    let source = self.by_segment.get(&key).ok_or_else(|| {
+                        TrainError::config(
+                            "data.labels",
+                            format!(
+                                "dataset {} episode {} segment {j} has no decision samples, so the anchor history of {} is unknown",
+                                key.0, key.1, s.sample_id
+                            ),
+                        )
+                    })?;
+                    values.extend_from_slice(source);
+                } else {
+                    values.extend(std::iter::repeat_n(0.0, self.width));
+                }
+            }
+        }
+        Ok((
+            Tensor::from_data(TensorData::new(values, [samples.len(), longest, self.width]), device),
+            lengths,
+        ))
+    }
+}
+
+/// Where a selector's frozen planner comes from.
+#[derive(Debug, Clone)]
+pub struct PlannerSource {
+    /// The planner checkpoint directory.
+    pub checkpoint: PathBuf,
+    /// How that planner was trained (LoRA planners are merged on load).
+    pub mode: PlannerMode,
+    /// The planner run's tokenizer.
+    pub tokenizer: CommandTokenizer,
+}
+
+impl PlannerSource {
+    /// Resolves a planner checkpoint, phase or run directory.
+    pub fn resolve(path: &Path) -> Result<Self> {
+        let checkpoint = checkpoint::resolve(path, Phase::Planner)?;
+        let state = checkpoint::read_state(&checkpoint)?;
+        if state.phase != Phase::Planner {
+            return Err(TrainError::checkpoint(
+                &checkpoint,
+                format!("is a {} checkpoint, not a planner", state.phase),
+            ));
+        }
+        let run = checkpoint::run_dir_of(&checkpoint)?;
+        let run_config = RunConfig::load(&run.join(crate::trainer::CONFIG), &[])?;
+        let tokenizer = CommandTokenizer::from_file(&run.join(TOKENIZER))?;
+        Ok(Self { checkpoint, mode: run_config.train.planner.mode, tokenizer })
+    }
+
+    /// The trained planner on `device`, adapters merged.
+    pub fn load(&self, preset: &ModelPreset, device: &Device) -> Result<Planner> {
+        let mut planner = preset.planner_config().init(device);
+        if self.mode == PlannerMode::Lora {
+            planner = planner.with_lora(&preset.lora);
+        }
+        load_module(&mut planner, &self.checkpoint.join(checkpoint::WEIGHTS))?;
+        Ok(planner.materialize())
+    }
+}
+
+/// The selector phase.
+#[derive(Debug)]
+pub struct SelectorPhaseModel<'a> {
+    config: &'a RunConfig,
+    selector: SelectorConfig,
+    planner: PlannerSource,
+    anchors: AnchorSources,
+    validation: Option<(&'a Corpus, Vec<SampleId>, AnchorSources)>,
+    batch: usize,
+}
+
+impl<'a> SelectorPhaseModel<'a> {
+    /// Finds the planner, checks it fits, and computes the anchor sources of the
+    /// training and validation segments with it.
+    pub fn prepare(context: &PhaseContext<'a>) -> Result<Self> {
+        let config = context.config;
+        let path = if config.train.selector.planner.as_os_str().is_empty() {
+            config.phase_dir(Phase::Planner)
+        } else {
+            config.train.selector.planner.clone()
+        };
+        let planner_source = PlannerSource::resolve(&path)?;
+        let device = context.devices[0].clone().inner();
+        let planner = planner_source.load(&config.model, &device)?;
+        let batch = context.optimization().batch / context.optimization().accumulation;
+        let episode_cache = config.data.episode_cache;
+        let tokenizer = &planner_source.tokenizer;
+        let anchors = AnchorSources::compute(
+            &planner,
+            context.corpus,
+            tokenizer,
+            &config.model,
+            batch,
+            episode_cache,
+            &device,
+        )?;
+        let validation = match context.validation {
+            Some(corpus) => Some((
+                corpus,
+                corpus.spread(config.train.validation_samples),
+                AnchorSources::compute(
+                    &planner,
+                    corpus,
+                    tokenizer,
+                    &config.model,
+                    batch,
+                    episode_cache,
+                    &device,
+                )?,
+            )),
+            None => None,
+        };
+        Ok(Self {
+            config,
+            selector: config.model.selector_config(),
+            planner: planner_source,
+            anchors,
+            validation,
+            batch,
+        })
+    }
+
+    fn structure(&self, device: &Device) -> Result<Selector> {
+        let planner = self.planner.load(&self.config.model, device)?;
+        Ok(Selector::from_planner(&self.selector, &planner, device).with_lora(&self.selector.lora))
+    }
+}
+
+/// Scores of a batch of decisions, `[b, H + 1]`, and their validity.
+pub fn selector_scores(
+    selector: &Selector,
+    samples: &[DecisionSample],
+    anchors: &AnchorSources,
+    tokenizer: &CommandTokenizer,
+    preset: &ModelPreset,
+    device: &Device,
+) -> Result<(Tensor<2>, Tensor<2, Bool>)> {
+    let images: Vec<_> = samples.iter().map(|s| s.images.as_slice()).collect();
+    let images = pixels(&images, preset.cameras, preset.vision.image_size, device)?;
+    let tensors =
+        decision_tensors(samples, tokenizer, (preset.horizon, preset.state_dim, preset.action_dim), device)?;
+    let (pool, lengths) = anchors.pools(samples, device)?;
+    let anchor = selector.anchor(pool, &lengths);
+    let output = selector.forward(SelectorInput {
+        images,
+        state: tensors.state,
+        commands: Commands::from_ids(&tensors.commands, tokenizer.pad, device),
+        anchor,
+        actions: tensors.actions,
+        valid: tensors.valid.clone(),
+    });
+    Ok((output.scores, tensors.valid))
+}
+
+/// Offline metrics and the mean loss of a selector over `ids` of `corpus`.
+#[allow(clippy::too_many_arguments)]
+pub fn evaluate_selector(
+    selector: &Selector,
+    corpus: &Corpus,
+    ids: &[SampleId],
+    anchors: &AnchorSources,
+    tokenizer: &CommandTokenizer,
+    config: &RunConfig,
+    batch: usize,
+    device: &Device,
+    mut progress: impl FnMut(usize),
+) -> Result<(OfflineMetrics, f64)> {
+    let loader = corpus.loader(config.data.episode_cache)?;
+    let mut accumulator = OfflineAccumulator::new(config.model.horizon);
+    let (mut loss, mut rows) = (0.0, 0usize);
+    for_each_batch(&loader, ids, batch, |mut samples| {
+        for sample in &mut samples {
+            sample.labels = unjittered(sample, corpus);
+        }
+        let (scores, _) = selector_scores(selector, &samples, anchors, tokenizer, &config.model, device)?;
+        let targets = SelectorTargets::from_priorities(samples.iter().map(|s| &s.labels), device);
+        let l = selector_loss(scores.clone(), &targets, config.train.selector.lambda_stop).total;
+        loss += f64::from(l.into_scalar::<f32>()) * samples.len() as f64;
+        rows += samples.len();
+        let width = config.model.horizon + 1;
+        let values: Vec<f32> = scores.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32");
+        for (sample, row) in samples.iter().zip(values.chunks(width)) {
+            accumulator.add(row, &sample.labels);
+        }
+        progress(samples.len());
+        Ok(())
+    })?;
+    Ok((accumulator.finish(), loss / rows.max(1) as f64))
+}
+
+impl PhaseModel for SelectorPhaseModel<'_> {
+    type Model = Selector;
+
+    fn initial(&self, device: &Device) -> Result<Selector> {
+        Ok(stable_param_ids(self.structure(device)?))
+    }
+
+    fn load(&self, device: &Device, weights: &Path) -> Result<Selector> {
+        let mut selector = self.structure(device)?;
+        load_trainable(&mut selector, weights)?;
+        Ok(stable_param_ids(selector))
+    }
+
+    fn save(&self, model: &Selector, weights: &Path) -> Result<()> {
+        Ok(save_trainable(model, weights)?)
+    }
+
+    fn rates(&self, factor: f64) -> (ModuleLearningRate, f64) {
+        let rates = &self.config.train.selector.lr;
+        (selector_rates(rates, factor), rates.heads * factor)
+    }
+
+    fn loss(&self, model: &Selector, samples: &[DecisionSample], device: &Device) -> Result<StepLoss> {
+        let (scores, _) = selector_scores(
+            model,
+            samples,
+            &self.anchors,
+            &self.planner.tokenizer,
+            &self.config.model,
+            device,
+        )?;
+        let targets = SelectorTargets::from_priorities(samples.iter().map(|s| &s.labels), device);
+        let loss = selector_loss(scores, &targets, self.config.train.selector.lambda_stop);
+        Ok(StepLoss { total: loss.total, parts: vec![("rank", loss.rank), ("stop", loss.stop)] })
+    }
+
+    fn validate(&self, model: &Selector, device: &Device) -> Result<Option<Metrics>> {
+        let Some((corpus, ids, anchors)) = &self.validation else { return Ok(None) };
+        let device = device.clone().inner();
+        let (metrics, loss) = evaluate_selector(
+            model,
+            corpus,
+            ids,
+            anchors,
+            &self.planner.tokenizer,
+            self.config,
+            self.batch,
+            &device,
+            |_| {},
+        )?;
+        let mut map = match serde_json::to_value(&metrics).expect("metrics serialise") {
+            serde_json::Value::Object(map) => map,
+            _ => unreachable!("a struct serialises to an object"),
+        };
+        map.remove("prefix_histogram");
+        map.insert("loss".into(), loss.into());
+        Ok(Some(map))
+    }
+
+    fn annotate(&self, state: &mut TrainerState) {
+        state.planner_weights = Some(self.planner.checkpoint.clone());
+    }
+
+    fn describe(&self, model: &Selector) -> String {
+        format!("{}; planner {}", describe(model, self.config), self.planner.checkpoint.display())
+    }
+}
+
+fn describe<M: Module>(model: &M, config: &RunConfig) -> String {
+    struct Count(usize, usize);
+    impl burn::module::ModuleVisitor for Count {
+        fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
+            let value = param.val();
+            let n = value.shape().num_elements();
+            self.0 += n;
+            if value.is_require_grad() {
+                self.1 += n;
+            }
+        }
+    }
+    let mut count = Count(0, 0);
+    model.visit(&mut count);
+    format!(
+        "{} preset, {:.2} M parameters ({:.2} M trainable), devices {}",
+        config.model.name,
+        count.0 as f64 / 1e6,
+        count.1 as f64 / 1e6,
+        config.train.devices.join(",")
+    )
+}

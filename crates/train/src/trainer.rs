@@ -1,0 +1,625 @@
+//! The training run: the phases of a [`RunConfig`] in order, each an optimisation
+//! loop with gradient accumulation, global clipping, periodic checkpoints and
+//! validation, exact resume, a stop on non-finite values, and a clean stop on
+//! request (SIGINT / SIGTERM in the CLI) that writes a checkpoint first.
+//!
+//! Several CUDA devices train data-parallel through burn's distributed gradients:
+//! every device holds a replica, its parameters are marked distributed, and each
+//! `backward` averages their gradients across devices (NCCL), so every replica
+//! clips and steps identically. Device 0 loads no more than its share, and alone
+//! writes logs, validations and checkpoints.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Barrier, Mutex};
+use std::time::Instant;
+
+use burn::module::{Module, ModuleMapper, Param};
+use burn::optim::lr_scheduler::module_lr_scheduler::ModuleLearningRate;
+use burn::optim::{GradientsParams, ModuleOptimizer};
+use burn::tensor::distributed::{DistributedConfig, DistributedContext, ReduceOperation};
+use burn::tensor::{Device, Tensor};
+use serde::Serialize;
+use sparkvla_data::loader::{DecisionLoader, DecisionSample};
+use sparkvla_data::sampler::{MixedSampler, SamplerConfig};
+use sparkvla_model::device::DeviceKind;
+use sparkvla_model::tokenizer::CommandTokenizer;
+
+use crate::checkpoint::{self, TrainerState};
+use crate::config::{Optimization, Phase, RunConfig};
+use crate::corpus::Corpus;
+use crate::error::{Result, TrainError};
+use crate::metrics::{self, MetricsLog, Record, StepRecord, ValidationRecord};
+use crate::optim::{adamw, add_grads, clip_global_norm, schedule_factor};
+use crate::phases::{PlannerPhaseModel, SelectorPhaseModel};
+
+/// The resolved configuration in a run directory.
+pub const CONFIG: &str = "config.toml";
+/// The tokenizer of a run.
+pub const TOKENIZER: &str = "tokenizer.json";
+
+/// What the caller sees of a run while it goes.
+pub trait Monitor: Sync {
+    /// A phase starts at `done` of `total` optimizer steps.
+    fn phase_started(&self, phase: Phase, done: u64, total: u64);
+    /// An optimizer step finished.
+    fn step(&self, record: &StepRecord);
+    /// A line worth telling the user (validation results, checkpoints).
+    fn message(&self, text: &str);
+    /// The phase's loop ended.
+    fn phase_finished(&self, phase: Phase);
+}
+
+/// How a phase ended.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct PhaseSummary {
+    /// The phase.
+    pub phase: Phase,
+    /// Optimizer steps done.
+    pub step: u64,
+    /// Steps the phase runs.
+    pub steps: u64,
+    /// The newest checkpoint.
+    pub checkpoint: PathBuf,
+    /// Wall time of the loop in this process, seconds.
+    pub wall_s: f64,
+    /// Training samples per second in this process.
+    pub samples_per_s: f64,
+    /// The last validation, if one ran.
+    pub validation: Option<serde_json::Map<String, serde_json::Value>>,
+    /// Whether it stopped on request before its last step.
+    pub interrupted: bool,
+}
+
+/// How a run ended.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct RunSummary {
+    /// The run directory.
+    pub run_dir: PathBuf,
+    /// The phases that ran or were already complete.
+    pub phases: Vec<PhaseSummary>,
+}
+
+impl RunSummary {
+    /// Whether a phase stopped on request.
+    pub fn interrupted(&self) -> bool {
+        self.phases.iter().any(|p| p.interrupted)
+    }
+}
+
+/// Starts a fresh run: refuses a run directory that already holds one.
+pub fn train(config: &RunConfig, monitor: &dyn Monitor, stop: &AtomicBool) -> Result<RunSummary> {
+    let run_dir = &config.train.run_dir;
+    let saved = run_dir.join(CONFIG);
+    if saved.exists() {
+        return Err(TrainError::config(
+            run_dir,
+            "already holds a run (config.toml); continue it with `--resume` or choose another `train.run_dir`",
+        ));
+    }
+    std::fs::create_dir_all(run_dir).map_err(|e| TrainError::io(run_dir, e))?;
+    std::fs::write(&saved, config.to_toml()).map_err(|e| TrainError::io(&saved, e))?;
+    run(config, monitor, stop)
+}
+
+/// Continues the run in `run_dir` from each phase's last checkpoint, with its saved
+/// configuration and `overrides`.
+pub fn resume(
+    run_dir: &Path,
+    overrides: &[String],
+    monitor: &dyn Monitor,
+    stop: &AtomicBool,
+) -> Result<RunSummary> {
+    let saved = run_dir.join(CONFIG);
+    if !saved.is_file() {
+        return Err(TrainError::config(run_dir, "holds no run to resume (no config.toml)"));
+    }
+    let mut config = RunConfig::load(&saved, overrides)?;
+    if config.train.run_dir != run_dir {
+        config.train.run_dir = run_dir.to_owned();
+    }
+    if !overrides.is_empty() {
+        std::fs::write(&saved, config.to_toml()).map_err(|e| TrainError::io(&saved, e))?;
+    }
+    run(&config, monitor, stop)
+}
+
+fn run(config: &RunConfig, monitor: &dyn Monitor, stop: &AtomicBool) -> Result<RunSummary> {
+    let kinds = config.devices()?;
+    let devices: Vec<Device> = kinds
+        .iter()
+        .map(|kind| {
+            kind.device()
+                .map(Device::autodiff)
+                .map_err(|e| TrainError::config("train.devices", e.to_string()))
+        })
+        .collect::<Result<_>>()?;
+    let corpus = Corpus::open(&config.data.labels, &config.model)?;
+    let validation = if config.data.validation.as_os_str().is_empty() {
+        None
+    } else {
+        Some(Corpus::open(&config.data.validation, &config.model)?)
+    };
+    let tokenizer = run_tokenizer(config, &corpus, validation.as_ref())?;
+    let mut phases = Vec::new();
+    for &phase in &config.train.phases {
+        let context = PhaseContext {
+            config,
+            phase,
+            dir: config.phase_dir(phase),
+            corpus: &corpus,
+            validation: validation.as_ref(),
+            tokenizer: &tokenizer,
+            devices: &devices,
+            kinds: &kinds,
+            monitor,
+            stop,
+        };
+        let summary = match phase {
+            Phase::Planner => context.run(PlannerPhaseModel::prepare(&context)?)?,
+            Phase::Selector => context.run(SelectorPhaseModel::prepare(&context)?)?,
+        };
+        let interrupted = summary.interrupted;
+        phases.push(summary);
+        if interrupted {
+            break;
+        }
+    }
+    Ok(RunSummary { run_dir: config.train.run_dir.clone(), phases })
+}
+
+/// The run's tokenizer: saved in the run directory on first use, read back after.
+fn run_tokenizer(
+    config: &RunConfig,
+    corpus: &Corpus,
+    validation: Option<&Corpus>,
+) -> Result<CommandTokenizer> {
+    let path = config.train.run_dir.join(TOKENIZER);
+    let tokenizer = if path.is_file() {
+        CommandTokenizer::from_file(&path)?
+    } else {
+        let tokenizer = match config.train.planner.tokenizer.as_str() {
+            "word-level" => {
+                let mut texts = Vec::new();
+                for corpus in std::iter::once(corpus).chain(validation) {
+                    for dataset in &corpus.datasets {
+                        texts.extend(dataset.tasks().values().cloned());
+                        for entry in dataset.episodes() {
+                            texts.extend(dataset.segments(entry.index).iter().map(|s| s.command.clone()));
+                        }
+                    }
+                }
+                CommandTokenizer::build_word_level(
+                    texts.iter().map(String::as_str),
+                    config.model.planner.state_bins,
+                )?
+            }
+            file => CommandTokenizer::from_file(Path::new(file))?,
+        };
+        tokenizer.save(&path)?;
+        tokenizer
+    };
+    let vocab = config.model.backbone.vocab_size;
+    if tokenizer.vocab_size() > vocab {
+        return Err(TrainError::config(
+            &path,
+            format!(
+                "the tokenizer has {} tokens, more than `model.backbone.vocab_size` = {vocab}",
+                tokenizer.vocab_size()
+            ),
+        ));
+    }
+    Ok(tokenizer)
+}
+
+/// Everything a phase runs with.
+pub struct PhaseContext<'a> {
+    /// The run configuration.
+    pub config: &'a RunConfig,
+    /// The phase.
+    pub phase: Phase,
+    /// Its directory in the run.
+    pub dir: PathBuf,
+    /// Training labels and datasets.
+    pub corpus: &'a Corpus,
+    /// Held-out labels and datasets.
+    pub validation: Option<&'a Corpus>,
+    /// The run's tokenizer.
+    pub tokenizer: &'a CommandTokenizer,
+    /// Devices, autodiff-enabled.
+    pub devices: &'a [Device],
+    kinds: &'a [DeviceKind],
+    monitor: &'a dyn Monitor,
+    stop: &'a AtomicBool,
+}
+
+impl std::fmt::Debug for PhaseContext<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PhaseContext").field("phase", &self.phase).field("dir", &self.dir).finish()
+    }
+}
+
+/// The loss of one micro-batch and the numbers logged with it.
+#[derive(Debug)]
+pub struct StepLoss {
+    /// The loss to differentiate: `[1]`.
+    pub total: Tensor<1>,
+    /// Logged parts, each `[1]`: `rank`, `stop`, `token_accuracy`.
+    pub parts: Vec<(&'static str, Tensor<1>)>,
+}
+
+/// What differs between the phases.
+pub trait PhaseModel: Sync {
+    /// The trained module.
+    type Model: Module + Send;
+
+    /// The model with fresh (or initial) weights on `device`, before any checkpoint.
+    fn initial(&self, device: &Device) -> Result<Self::Model>;
+    /// The model loaded from a checkpoint's weights file.
+    fn load(&self, device: &Device, weights: &Path) -> Result<Self::Model>;
+    /// Writes the checkpoint's weights file.
+    fn save(&self, model: &Self::Model, weights: &Path) -> Result<()>;
+    /// Learning rates at schedule factor `factor`, and the default group's rate.
+    fn rates(&self, factor: f64) -> (ModuleLearningRate, f64);
+    /// The loss of a micro-batch.
+    fn loss(&self, model: &Self::Model, samples: &[DecisionSample], device: &Device) -> Result<StepLoss>;
+    /// Validation metrics on held-out samples (called on device 0 only).
+    fn validate(
+        &self,
+        model: &Self::Model,
+        device: &Device,
+    ) -> Result<Option<serde_json::Map<String, serde_json::Value>>>;
+    /// Extra state saved with each checkpoint.
+    fn annotate(&self, state: &mut TrainerState);
+    /// A one-line description for the log.
+    fn describe(&self, model: &Self::Model) -> String;
+}
+
+/// Shared between data-parallel workers: the decision to stop, taken by device 0
+/// between two barriers so every replica leaves at the same step.
+struct Control {
+    barrier: Barrier,
+    halt: AtomicBool,
+    fault: Mutex<Option<TrainError>>,
+}
+
+impl PhaseContext<'_> {
+    /// The phase's optimisation settings.
+    pub fn optimization(&self) -> &Optimization {
+        self.config.optimization(self.phase)
+    }
+
+    fn run<P: PhaseModel>(&self, model: P) -> Result<PhaseSummary> {
+        std::fs::create_dir_all(&self.dir).map_err(|e| TrainError::io(&self.dir, e))?;
+        let optimization = self.optimization().clone();
+        let start = checkpoint::last(&self.dir)?;
+        let start_state = start.as_deref().map(checkpoint::read_state).transpose()?;
+        if let Some(state) = &start_state
+            && (state.phase != self.phase
+                || state.steps != optimization.steps && state.step > optimization.steps)
+        {
+            return Err(TrainError::checkpoint(
+                start.as_deref().unwrap_or(&self.dir),
+                format!(
+                    "is step {} of a {} phase; this run's {} phase has {} steps",
+                    state.step, state.phase, self.phase, optimization.steps
+                ),
+            ));
+        }
+        let done = start_state.as_ref().map_or(0, |s| s.step);
+        if let (Some(dir), true) = (&start, done >= optimization.steps) {
+            let validation =
+                metrics::read(&self.dir.join(metrics::METRICS))?.into_iter().rev().find_map(|r| match r {
+                    Record::Validation(v) => Some(v.metrics),
+                    Record::Train(_) => None,
+                });
+            self.monitor.message(&format!("{} phase already complete at {}", self.phase, dir.display()));
+            return Ok(PhaseSummary {
+                phase: self.phase,
+                step: done,
+                steps: optimization.steps,
+                checkpoint: dir.clone(),
+                wall_s: 0.0,
+                samples_per_s: 0.0,
+                validation,
+                interrupted: false,
+            });
+        }
+        let world = self.devices.len();
+        let control =
+            Control { barrier: Barrier::new(world), halt: AtomicBool::new(false), fault: Mutex::new(None) };
+        let summary = if world == 1 {
+            self.worker(&model, 0, &start, &start_state, &control)?
+        } else {
+            if self.kinds.iter().any(|k| !matches!(k, DeviceKind::Cuda(_))) {
+                return Err(TrainError::config(
+                    "train.devices",
+                    "data-parallel training runs on CUDA devices only",
+                ));
+            }
+            let _context = DistributedContext::init(
+                self.devices.to_vec(),
+                DistributedConfig { all_reduce_op: ReduceOperation::Mean },
+            );
+            let results: Vec<Result<Option<PhaseSummary>>> = std::thread::scope(|scope| {
+                let handles: Vec<_> = (0..world)
+                    .map(|rank| {
+                        let (model, start, start_state, control) = (&model, &start, &start_state, &control);
+                        scope.spawn(move || {
+                            self.worker(model, rank, start, start_state, control)
+                                .map(|s| (rank == 0).then_some(s))
+                        })
+                    })
+                    .collect();
+                handles
+                    .into_iter()
+                    .map(|h| {
+                        h.join().unwrap_or_else(|_| {
+                            Err(TrainError::config("train.devices", "a data-parallel worker panicked"))
+                        })
+                    })
+                    .collect()
+            });
+            let mut summary = None;
+            for result in results {
+                if let Some(s) = result? {
+                    summary = Some(s);
+                }
+            }
+            summary.expect("device 0 reports")
+        };
+        self.monitor.phase_finished(self.phase);
+        Ok(summary)
+    }
+
+    fn worker<P: PhaseModel>(
+        &self,
+        phase: &P,
+        rank: usize,
+        start: &Option<PathBuf>,
+        start_state: &Option<TrainerState>,
+        control: &Control,
+    ) -> Result<PhaseSummary> {
+        let device = &self.devices[rank];
+        let world = self.devices.len();
+        let leader = rank == 0;
+        let o = self.optimization().clone();
+        device.seed(self.config.train.seed);
+        let mut model = match start {
+            Some(dir) => phase.load(device, &dir.join(checkpoint::WEIGHTS))?,
+            None => phase.initial(device)?,
+        };
+        let mut optimizer: ModuleOptimizer = adamw(o.weight_decay);
+        if let Some(dir) = start {
+            let path = dir.join(checkpoint::OPTIMIZER);
+            optimizer = optimizer
+                .load(&path)
+                .map_err(|e| TrainError::checkpoint(dir, format!("{}: {e}", checkpoint::OPTIMIZER)))?;
+        }
+        if world > 1 {
+            model = model.map(&mut Distributed);
+        }
+        let mut sampler = MixedSampler::new(
+            &self.corpus.labels.table,
+            SamplerConfig { demo_fraction: self.config.data.demo_fraction, seed: self.config.train.seed },
+        )?;
+        let mut step = 0;
+        let mut samples_seen = 0;
+        if let Some(state) = start_state {
+            sampler.restore(state.sampler);
+            step = state.step;
+            samples_seen = state.samples;
+        }
+        let loader = self.corpus.loader(self.config.data.episode_cache)?;
+        let mut log = if leader { Some(MetricsLog::open(&self.dir, step)?) } else { None };
+        if leader {
+            self.monitor.message(&format!("{} phase: {}", self.phase, phase.describe(&model)));
+            self.monitor.phase_started(self.phase, step, o.steps);
+        }
+        let micro = o.batch / o.accumulation;
+        let shard = micro / world;
+        let mut last_checkpoint = start.clone();
+        let mut validation = None;
+        let began = Instant::now();
+        let samples_at_start = samples_seen;
+        let mut interrupted = false;
+        while step < o.steps {
+            let tick = Instant::now();
+            let (lr, default_lr) = phase.rates(schedule_factor(&o, step));
+            let mut grads: Option<GradientsParams> = None;
+            let mut sums: Vec<(&'static str, f64)> = Vec::new();
+            let mut loss_sum = 0.0;
+            for _ in 0..o.accumulation {
+                let draws = sampler.next_batch(micro);
+                let mine = &draws[rank * shard..(rank + 1) * shard];
+                let samples = loader.load(mine)?;
+                let loss = phase.loss(&model, &samples, device)?;
+                let scaled = loss.total.clone().div_scalar(o.accumulation as f64);
+                let micro_grads = GradientsParams::from_grads(scaled.backward(), &model);
+                match grads.as_mut() {
+                    Some(sum) => add_grads(&model, sum, micro_grads),
+                    None => grads = Some(micro_grads),
+                }
+                let mut values = vec![loss.total];
+                values.extend(loss.parts.iter().map(|(_, t)| t.clone()));
+                let values: Vec<f32> = Tensor::cat(values, 0)
+                    .into_data()
+                    .convert::<f32>()
+                    .try_to_vec::<f32>()
+                    .expect("f32 losses");
+                loss_sum += f64::from(values[0]);
+                for (i, (name, _)) in loss.parts.iter().enumerate() {
+                    match sums.iter_mut().find(|(n, _)| n == name) {
+                        Some((_, v)) => *v += f64::from(values[i + 1]),
+                        None => sums.push((name, f64::from(values[i + 1]))),
+                    }
+                }
+            }
+            let mut grads = grads.expect("at least one micro-batch");
+            let grad_norm = clip_global_norm(&model, &mut grads, o.clip_norm);
+            let loss = loss_sum / o.accumulation as f64;
+            let fault = if !loss.is_finite() {
+                Some(("loss", loss))
+            } else if !grad_norm.is_finite() {
+                Some(("gradient norm", grad_norm))
+            } else {
+                None
+            };
+            if let Some((what, value)) = fault {
+                let last_checkpoint = last_checkpoint.as_ref().map_or_else(
+                    || "none (no checkpoint was written yet)".to_owned(),
+                    |p| p.display().to_string(),
+                );
+                // Every replica sees the same averaged gradient norm, so all stop here.
+                return Err(TrainError::NonFinite { step: step + 1, what, value, last_checkpoint });
+            }
+            model = optimizer.step(lr, model, grads);
+            step += 1;
+            samples_seen += o.batch as u64;
+            let mut parts = sums.iter().map(|&(n, v)| (n, v / o.accumulation as f64));
+            let mut part = |name: &str| parts.by_ref().find(|(n, _)| *n == name).map(|(_, v)| v);
+            let record = StepRecord {
+                phase: self.phase,
+                step,
+                loss,
+                rank: part("rank"),
+                stop: part("stop"),
+                token_accuracy: part("token_accuracy"),
+                lr: default_lr,
+                grad_norm,
+                samples_per_s: o.batch as f64 / tick.elapsed().as_secs_f64().max(1e-9),
+            };
+            let finished = step == o.steps;
+            let validate_now = finished
+                || (self.config.train.validate_every > 0 && step % self.config.train.validate_every == 0);
+            let checkpoint_now = finished || step % self.config.train.checkpoint_every == 0;
+            if leader {
+                let log = log.as_mut().expect("device 0 logs");
+                log.append(&Record::Train(record.clone()))?;
+                self.monitor.step(&record);
+                if validate_now && let Some(metrics) = phase.validate(&model.valid(), device)? {
+                    self.monitor.message(&format!(
+                        "{} step {step}: validation {}",
+                        self.phase,
+                        summary_line(&metrics)
+                    ));
+                    log.append(&Record::Validation(ValidationRecord {
+                        phase: self.phase,
+                        step,
+                        metrics: metrics.clone(),
+                    }))?;
+                    validation = Some(metrics);
+                }
+            }
+            // Device 0 decides whether everyone stops after this step.
+            let halting = self.decide(control, leader, || self.stop.load(Ordering::SeqCst));
+            let mut failure = None;
+            if leader && (checkpoint_now || halting) {
+                let mut state = TrainerState {
+                    phase: self.phase,
+                    step,
+                    steps: o.steps,
+                    sampler: sampler.state(),
+                    samples: samples_seen,
+                    planner_weights: None,
+                };
+                phase.annotate(&mut state);
+                let written = checkpoint::write(&self.dir, &state, |dir| {
+                    phase.save(&model, &dir.join(checkpoint::WEIGHTS))?;
+                    let path = dir.join(checkpoint::OPTIMIZER);
+                    optimizer
+                        .save(&path)
+                        .map_err(|e| TrainError::checkpoint(dir, format!("{}: {e}", checkpoint::OPTIMIZER)))
+                });
+                match written {
+                    Ok(path) => last_checkpoint = Some(path),
+                    Err(e) => failure = Some(e),
+                }
+            }
+            if world > 1 {
+                // A failure on device 0 reaches every replica at the same barrier.
+                if let Some(e) = failure.take() {
+                    *control.fault.lock().unwrap_or_else(|p| p.into_inner()) = Some(e);
+                }
+                control.barrier.wait();
+                let mut fault = control.fault.lock().unwrap_or_else(|p| p.into_inner());
+                if fault.is_some() {
+                    return Err(if leader {
+                        fault.take().expect("checked")
+                    } else {
+                        TrainError::config("train.devices", "device 0 failed; see its error")
+                    });
+                }
+            }
+            if let Some(e) = failure {
+                return Err(e);
+            }
+            if halting && !finished {
+                interrupted = true;
+                break;
+            }
+        }
+        if leader {
+            metrics::plot_losses(&self.dir, self.phase)?;
+        }
+        let wall_s = began.elapsed().as_secs_f64();
+        Ok(PhaseSummary {
+            phase: self.phase,
+            step,
+            steps: o.steps,
+            checkpoint: last_checkpoint.unwrap_or_default(),
+            wall_s,
+            samples_per_s: (samples_seen - samples_at_start) as f64 / wall_s.max(1e-9),
+            validation,
+            interrupted,
+        })
+    }
+
+    /// Whether to stop after this step, the same answer on every replica.
+    fn decide(&self, control: &Control, leader: bool, requested: impl Fn() -> bool) -> bool {
+        if self.devices.len() == 1 {
+            return requested();
+        }
+        control.barrier.wait();
+        if leader {
+            control.halt.store(requested(), Ordering::SeqCst);
+        }
+        control.barrier.wait();
+        control.halt.load(Ordering::SeqCst)
+    }
+}
+
+/// Marks every trainable parameter as distributed, so `backward` averages its
+/// gradient over the replicas.
+struct Distributed;
+
+impl ModuleMapper for Distributed {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let (id, tensor, mapper) = param.consume();
+        let tensor = if tensor.is_require_grad() { tensor.set_distributed(id) } else { tensor };
+        Param::from_mapped_value(id, tensor, mapper)
+    }
+}
+
+/// `name value` pairs of the numeric metrics, for one log line.
+fn summary_line(metrics: &serde_json::Map<String, serde_json::Value>) -> String {
+    metrics
+        .iter()
+        .filter_map(|(k, v)| v.as_f64().map(|v| format!("{k} {v:.4}")))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+/// Loads the samples of `ids` (epoch 0) in batches of `batch`, calling `each` per batch.
+pub fn for_each_batch(
+    loader: &DecisionLoader<'_>,
+    ids: &[sparkvla_data::SampleId],
+    batch: usize,
+    mut each: impl FnMut(Vec<DecisionSample>) -> Result<()>,
+) -> Result<()> {
+    for chunk in ids.chunks(batch.max(1)) {
+        let draws: Vec<_> = chunk.iter().map(|&id| (id, 0)).collect();
+        each(loader.load(&draws)?)?;
+    }
+    Ok(())
+}

@@ -1,0 +1,75 @@
+//! `sparkvla eval`: offline metrics of a selector checkpoint on held-out labels.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::{Args, Subcommand};
+use sparkvla_model::device::DeviceKind;
+use sparkvla_train::evaluate::evaluate_offline;
+
+use crate::progress;
+
+/// `sparkvla eval …`.
+#[derive(Debug, Subcommand)]
+pub enum EvalCommand {
+    /// Stop accuracy, ranking accuracy, covering and overshoot on held-out labels.
+    Offline(OfflineArgs),
+}
+
+/// `sparkvla eval offline`.
+#[derive(Debug, Args)]
+pub struct OfflineArgs {
+    /// A selector checkpoint, its phase directory or its run directory (newest checkpoint).
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Held-out labels (`sparkvla labels build --out DIR`).
+    #[arg(long)]
+    labels: PathBuf,
+    /// Output directory (default: `<checkpoint>/offline`).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Samples per forward pass.
+    #[arg(long, default_value_t = 32)]
+    batch: usize,
+    /// Device.
+    #[arg(long, default_value = "flex")]
+    device: DeviceKind,
+}
+
+/// Runs `sparkvla eval …`.
+pub fn run(command: EvalCommand) -> anyhow::Result<()> {
+    match command {
+        EvalCommand::Offline(args) => offline(args),
+    }
+}
+
+fn offline(args: OfflineArgs) -> anyhow::Result<()> {
+    let device = args.device.device()?;
+    let bar = progress::bar(0, "scoring", "samples");
+    let report = evaluate_offline(&args.checkpoint, &args.labels, args.batch, &device, |n, total| {
+        bar.set_length(total as u64);
+        bar.inc(n as u64);
+    })?;
+    bar.finish_and_clear();
+    let out = args.out.unwrap_or_else(|| report.checkpoint.join("offline"));
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    let write = |name: &str, text: String| {
+        let path = out.join(name);
+        std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))
+    };
+    write("metrics.json", serde_json::to_string_pretty(&report)?)?;
+    let markdown = report.markdown();
+    write("report.md", markdown.clone())?;
+    write("prefix_histogram.svg", report.histogram().to_svg())?;
+    println!("{markdown}");
+    let m = &report.metrics;
+    println!(
+        "offline: {} samples, Stop Acc. {:.1} % (majority class {:.1} %), pairwise {:.1} %; report in {}",
+        m.samples,
+        100.0 * m.stop_accuracy,
+        100.0 * m.majority_rate,
+        100.0 * m.pairwise_accuracy,
+        out.display()
+    );
+    Ok(())
+}
