@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::{Args, Subcommand};
 use sparkvla_model::device::DeviceKind;
+use sparkvla_train::checkpoint::{run_dir_of, step_name};
 use sparkvla_train::evaluate::evaluate_offline;
 
 use crate::progress;
@@ -25,7 +26,7 @@ pub struct OfflineArgs {
     /// Held-out labels (`sparkvla labels build --out DIR`).
     #[arg(long)]
     labels: PathBuf,
-    /// Output directory (default: `<checkpoint>/offline`).
+    /// Output directory (default: `RUN/eval/offline-step-XXXXXXX`).
     #[arg(long)]
     out: Option<PathBuf>,
     /// Samples per forward pass.
@@ -51,7 +52,12 @@ fn offline(args: OfflineArgs) -> anyhow::Result<()> {
         bar.inc(n as u64);
     })?;
     bar.finish_and_clear();
-    let out = args.out.unwrap_or_else(|| report.checkpoint.join("offline"));
+    let out = match args.out {
+        Some(out) => out,
+        None => {
+            run_dir_of(&report.checkpoint)?.join("eval").join(format!("offline-{}", step_name(report.step)))
+        }
+    };
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let write = |name: &str, text: String| {
         let path = out.join(name);

@@ -9,15 +9,18 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use anyhow::Context;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use sparkvla_train::metrics::StepRecord;
+use sparkvla_train::metrics::{self, StepRecord};
 use sparkvla_train::{Monitor, Phase, RunConfig};
 
 /// `sparkvla train`.
 #[derive(Debug, Args)]
 pub struct TrainArgs {
     /// Run configuration (`configs/mini.toml`, `configs/paper.toml`).
-    #[arg(long, required_unless_present = "resume", conflicts_with = "resume")]
+    #[arg(long, required_unless_present_any = ["resume", "plot"], conflicts_with_all = ["resume", "plot"])]
     config: Option<PathBuf>,
+    /// Redraw the loss plots of the run in this directory from its metrics, without training.
+    #[arg(long, value_name = "RUN_DIR", conflicts_with = "resume")]
+    plot: Option<PathBuf>,
     /// Continue the run in this directory from each phase's last checkpoint.
     #[arg(long, value_name = "RUN_DIR")]
     resume: Option<PathBuf>,
@@ -73,6 +76,18 @@ impl Monitor for Bar {
 
 /// Runs `sparkvla train`.
 pub fn run(args: TrainArgs) -> anyhow::Result<()> {
+    if let Some(run_dir) = &args.plot {
+        let mut drawn = 0;
+        for phase in [Phase::Planner, Phase::Selector] {
+            let dir = run_dir.join(phase.name());
+            if dir.join(metrics::METRICS).is_file() {
+                println!("{}", metrics::plot_losses(&dir, phase)?.display());
+                drawn += 1;
+            }
+        }
+        anyhow::ensure!(drawn > 0, "{} holds no phase with a metrics.jsonl", run_dir.display());
+        return Ok(());
+    }
     let mut overrides = args.overrides;
     if !args.devices.is_empty() {
         let list: Vec<String> = args.devices.iter().map(|d| format!("\"{d}\"")).collect();
@@ -95,7 +110,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
             let config = RunConfig::load(config, &overrides)?;
             sparkvla_train::train(&config, &monitor, &stop)?
         }
-        (None, None) => unreachable!("clap requires --config or --resume"),
+        (None, None) => unreachable!("clap requires --config, --resume or --plot"),
     };
     for phase in &summary.phases {
         let validation = phase

@@ -163,11 +163,30 @@ pub fn episode(config: &SynthConfig, index: usize) -> Result<Episode> {
         let mut frames = Vec::with_capacity(length);
         for t in 0..length {
             let subtask = segments.iter().rposition(|s| s.onset <= t as i64).unwrap_or(0);
-            let png = encode_png(size, size, &render(size, t, subtask, camera)).map_err(|source| {
-                DataError::Image {
-                    at: Origin::file(format!("synthetic episode {index}")),
-                    source: Box::new(source),
+            let mut done = [false; COMMANDS.len()];
+            for segment in &segments {
+                if segment.tau.is_some_and(|tau| (t as i64) > tau) {
+                    done[COMMANDS.iter().position(|c| *c == segment.command).unwrap_or(0)] = true;
                 }
+            }
+            // The gripper (the square) reaches the right edge exactly at the subtask's
+            // boundary, one pixel per frame: how far it has to go is how many actions remain.
+            let travel = size as i64 - size as i64 / 4;
+            let segment = &segments[subtask];
+            let x = match segment.tau {
+                Some(tau) => travel - (tau - t as i64).clamp(0, travel),
+                None => (t as i64 - segment.onset) % (travel + 1),
+            };
+            // The background shows the subtask being performed; after the last boundary
+            // the scene settles into a neutral grey.
+            let performing = segments
+                .iter()
+                .find(|s| s.onset <= t as i64 && s.tau.is_none_or(|tau| t as i64 <= tau))
+                .map(|s| COMMANDS.iter().position(|c| *c == s.command).unwrap_or(0));
+            let scene = Scene { t, performing, camera, gripper_x: x as usize, done: &done };
+            let png = encode_png(size, size, &render(size, &scene)).map_err(|source| DataError::Image {
+                at: Origin::file(format!("synthetic episode {index}")),
+                source: Box::new(source),
             })?;
             frames.push(png);
         }
@@ -177,20 +196,43 @@ pub fn episode(config: &SynthConfig, index: usize) -> Result<Episode> {
     Ok(Episode { task, state, action, images, segments, kind: Some(kind) })
 }
 
-/// A flat-coloured scene with a square that moves with time: enough structure for the image
-/// path to be exercised end to end and for PNG sizes to be realistic for small frames.
-fn render(size: u32, t: usize, subtask: usize, camera: usize) -> Vec<u8> {
+/// What one synthetic frame shows.
+struct Scene<'a> {
+    t: usize,
+    /// Command index of the subtask in progress; `None` once the last one is complete.
+    performing: Option<usize>,
+    camera: usize,
+    /// Left edge of the square, which tracks the current subtask's progress.
+    gripper_x: usize,
+    /// Per command: whether a subtask with that command is complete.
+    done: &'a [bool; COMMANDS.len()],
+}
+
+/// A scene tinted by the subtask in progress, with a square that travels right as that
+/// subtask progresses, and along the top edge one lamp per command that lights once a
+/// subtask with that command is complete: like a real camera, it shows what is being done,
+/// how far along it is and which goals are reached, so a selector can learn how many
+/// actions remain and when to stop.
+fn render(size: u32, scene: &Scene<'_>) -> Vec<u8> {
+    let Scene { t, performing, camera, gripper_x, done } = *scene;
     let s = size as usize;
     let mut rgb = vec![0u8; s * s * 3];
-    let base = [(40 + 50 * subtask) as u8 % 255, (90 + 30 * camera) as u8, 120];
+    let base = match performing {
+        Some(command) => [(20 + 28 * command) as u8, (90 + 30 * camera) as u8, (200 - 22 * command) as u8],
+        None => [128, 128, 128],
+    };
     let square = s / 4;
-    let (cx, cy) = ((t * 2) % (s - square), (t * 3 / 2) % (s - square));
+    let (cx, cy) = (gripper_x.min(s - square), (t * 3 / 2) % (s - square));
     for y in 0..s {
         for x in 0..s {
             let inside = (cx..cx + square).contains(&x) && (cy..cy + square).contains(&y);
             let shade = ((x + y) / 4) as u8;
             let px = &mut rgb[(y * s + x) * 3..(y * s + x) * 3 + 3];
-            if inside {
+            let lamp_width = s / COMMANDS.len();
+            let lamp = (y < lamp_width.max(2) && x % lamp_width.max(1) > 0).then(|| x / lamp_width.max(1));
+            if let Some(lamp) = lamp.filter(|&l| l < COMMANDS.len()) {
+                px.copy_from_slice(if done[lamp] { &[250, 250, 250] } else { &[10, 10, 10] });
+            } else if inside {
                 px.copy_from_slice(&[230, 200, 40]);
             } else {
                 px.copy_from_slice(&[base[0].wrapping_add(shade), base[1], base[2].wrapping_sub(shade)]);

@@ -89,17 +89,14 @@ impl RunSummary {
 
 /// Starts a fresh run: refuses a run directory that already holds one.
 pub fn train(config: &RunConfig, monitor: &dyn Monitor, stop: &AtomicBool) -> Result<RunSummary> {
-    let run_dir = &config.train.run_dir;
-    let saved = run_dir.join(CONFIG);
+    let saved = config.train.run_dir.join(CONFIG);
     if saved.exists() {
         return Err(TrainError::config(
-            run_dir,
+            &config.train.run_dir,
             "already holds a run (config.toml); continue it with `--resume` or choose another `train.run_dir`",
         ));
     }
-    std::fs::create_dir_all(run_dir).map_err(|e| TrainError::io(run_dir, e))?;
-    std::fs::write(&saved, config.to_toml()).map_err(|e| TrainError::io(&saved, e))?;
-    run(config, monitor, stop)
+    run(config, true, monitor, stop)
 }
 
 /// Continues the run in `run_dir` from each phase's last checkpoint, with its saved
@@ -115,16 +112,18 @@ pub fn resume(
         return Err(TrainError::config(run_dir, "holds no run to resume (no config.toml)"));
     }
     let mut config = RunConfig::load(&saved, overrides)?;
-    if config.train.run_dir != run_dir {
-        config.train.run_dir = run_dir.to_owned();
-    }
-    if !overrides.is_empty() {
-        std::fs::write(&saved, config.to_toml()).map_err(|e| TrainError::io(&saved, e))?;
-    }
-    run(&config, monitor, stop)
+    config.train.run_dir = run_dir.to_owned();
+    run(&config, !overrides.is_empty(), monitor, stop)
 }
 
-fn run(config: &RunConfig, monitor: &dyn Monitor, stop: &AtomicBool) -> Result<RunSummary> {
+/// Opens and checks every input, then (`save_config`) writes the resolved
+/// configuration, then runs the phases.
+fn run(
+    config: &RunConfig,
+    save_config: bool,
+    monitor: &dyn Monitor,
+    stop: &AtomicBool,
+) -> Result<RunSummary> {
     let kinds = config.devices()?;
     let devices: Vec<Device> = kinds
         .iter()
@@ -140,7 +139,13 @@ fn run(config: &RunConfig, monitor: &dyn Monitor, stop: &AtomicBool) -> Result<R
     } else {
         Some(Corpus::open(&config.data.validation, &config.model)?)
     };
+    let run_dir = &config.train.run_dir;
+    std::fs::create_dir_all(run_dir).map_err(|e| TrainError::io(run_dir, e))?;
     let tokenizer = run_tokenizer(config, &corpus, validation.as_ref())?;
+    if save_config {
+        let saved = run_dir.join(CONFIG);
+        std::fs::write(&saved, config.to_toml()).map_err(|e| TrainError::io(&saved, e))?;
+    }
     let mut phases = Vec::new();
     for &phase in &config.train.phases {
         let context = PhaseContext {

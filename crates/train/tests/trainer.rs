@@ -1,0 +1,179 @@
+//! The training loop on a generated mini dataset: resuming is exact, non-finite
+//! values stop the run with the last checkpoint intact, and bad inputs are refused
+//! before any compute.
+
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use sparkvla_data::Dataset;
+use sparkvla_data::labels::{LabelBuilder, LabelConfig, LabelSet};
+use sparkvla_data::synth::{self, SynthConfig, SynthKind};
+use sparkvla_train::checkpoint::{self, step_name};
+use sparkvla_train::metrics::{self, Record, StepRecord};
+use sparkvla_train::{Monitor, Phase, RunConfig, TrainError};
+
+/// Writes a small mixed dataset and its labels (horizon `horizon`) under `root`.
+fn fixture(root: &Path, horizon: usize) -> PathBuf {
+    let data = root.join("data");
+    let config = SynthConfig { episodes: 6, kind: SynthKind::Mixed, seed: 11, ..SynthConfig::default() };
+    synth::write_dataset(&data, &config, &|| {}).unwrap();
+    let datasets = vec![Dataset::open(&data).unwrap()];
+    let label_config = LabelConfig { horizon, ..LabelConfig::default() };
+    let report = LabelBuilder::new(&label_config).build(&datasets).unwrap();
+    let labels = root.join(format!("labels-h{horizon}"));
+    LabelSet::from_build(report, &label_config, &datasets, &[data.display().to_string()])
+        .write(&labels)
+        .unwrap();
+    labels
+}
+
+fn config(labels: &Path, run_dir: &Path, extra: &[&str]) -> RunConfig {
+    let mut overrides = vec![
+        format!("data.labels={}", labels.display()),
+        format!("data.validation={}", labels.display()),
+        format!("train.run_dir={}", run_dir.display()),
+        "train.planner.steps=4".into(),
+        "train.planner.batch=4".into(),
+        "train.planner.warmup=1".into(),
+        "train.selector.steps=4".into(),
+        "train.selector.batch=4".into(),
+        "train.selector.accumulation=2".into(),
+        "train.selector.warmup=1".into(),
+        "train.checkpoint_every=2".into(),
+        "train.validate_every=0".into(),
+        "train.validation_samples=8".into(),
+    ];
+    overrides.extend(extra.iter().map(|s| s.to_string()));
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/mini.toml");
+    RunConfig::load(&path, &overrides).unwrap()
+}
+
+/// Records the steps and raises the stop flag after the listed ones.
+struct StopAfter {
+    at: Vec<(Phase, u64)>,
+    flag: AtomicBool,
+    seen: Mutex<Vec<(Phase, u64)>>,
+}
+
+impl StopAfter {
+    fn new(at: &[(Phase, u64)]) -> Self {
+        Self { at: at.to_vec(), flag: AtomicBool::new(false), seen: Mutex::new(Vec::new()) }
+    }
+}
+
+impl Monitor for StopAfter {
+    fn phase_started(&self, _phase: Phase, _done: u64, _total: u64) {}
+    fn step(&self, record: &StepRecord) {
+        self.seen.lock().unwrap().push((record.phase, record.step));
+        if self.at.contains(&(record.phase, record.step)) {
+            self.flag.store(true, Ordering::SeqCst);
+        }
+    }
+    fn message(&self, _text: &str) {}
+    fn phase_finished(&self, _phase: Phase) {}
+}
+
+fn train(config: &RunConfig, monitor: &StopAfter) -> sparkvla_train::Result<sparkvla_train::RunSummary> {
+    sparkvla_train::train(config, monitor, &monitor.flag)
+}
+
+fn resume(run_dir: &Path, monitor: &StopAfter) -> sparkvla_train::Result<sparkvla_train::RunSummary> {
+    sparkvla_train::resume(run_dir, &[], monitor, &monitor.flag)
+}
+
+fn losses(phase_dir: &Path) -> Vec<(u64, f64)> {
+    metrics::read(&phase_dir.join(metrics::METRICS))
+        .unwrap()
+        .into_iter()
+        .filter_map(|r| match r {
+            Record::Train(r) => Some((r.step, r.loss)),
+            Record::Validation(_) => None,
+        })
+        .collect()
+}
+
+fn bytes(path: PathBuf) -> Vec<u8> {
+    std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+#[test]
+fn interrupted_and_resumed_runs_match_a_straight_run_bit_for_bit() {
+    let root = tempfile::tempdir().unwrap();
+    let labels = fixture(root.path(), 50);
+    let straight = root.path().join("straight");
+    let summary = train(&config(&labels, &straight, &[]), &StopAfter::new(&[])).unwrap();
+    assert!(!summary.interrupted());
+    assert_eq!(summary.phases.len(), 2);
+
+    // Stopped after planner step 2, then after selector step 2 (mid-way through its
+    // accumulation-sized batches), and resumed each time.
+    let pieces = root.path().join("pieces");
+    let first = train(&config(&labels, &pieces, &[]), &StopAfter::new(&[(Phase::Planner, 2)])).unwrap();
+    assert!(first.interrupted());
+    assert_eq!(first.phases[0].step, 2);
+    let second = resume(&pieces, &StopAfter::new(&[(Phase::Selector, 2)])).unwrap();
+    assert!(second.interrupted());
+    let monitor = StopAfter::new(&[]);
+    let third = resume(&pieces, &monitor).unwrap();
+    assert!(!third.interrupted());
+    assert_eq!(*monitor.seen.lock().unwrap(), vec![(Phase::Selector, 3), (Phase::Selector, 4)]);
+
+    for phase in ["planner", "selector"] {
+        let (a, b) = (straight.join(phase), pieces.join(phase));
+        assert_eq!(losses(&a), losses(&b), "{phase} losses differ");
+        assert_eq!(losses(&a).len(), 4);
+        let last = |dir: &Path, file: &str| checkpoint::checkpoints_dir(dir).join(step_name(4)).join(file);
+        for file in [checkpoint::WEIGHTS, checkpoint::OPTIMIZER] {
+            assert!(bytes(last(&a, file)) == bytes(last(&b, file)), "{phase} {file} differs after resuming");
+        }
+        assert!(a.join(metrics::LOSS_PLOT).is_file());
+    }
+    let saved = RunConfig::load(&straight.join("config.toml"), &[]).unwrap();
+    assert_eq!(saved, config(&labels, &straight, &[]));
+
+    // A finished run resumes to nothing.
+    let monitor = StopAfter::new(&[]);
+    resume(&straight, &monitor).unwrap();
+    assert!(monitor.seen.lock().unwrap().is_empty());
+    assert!(matches!(
+        train(&config(&labels, &straight, &[]), &StopAfter::new(&[])),
+        Err(TrainError::Config { .. })
+    ));
+}
+
+#[test]
+fn a_diverging_run_stops_naming_the_step_and_keeps_its_last_checkpoint() {
+    let root = tempfile::tempdir().unwrap();
+    let labels = fixture(root.path(), 50);
+    let run = root.path().join("run");
+    let overrides = [
+        "train.planner.steps=1",
+        "train.selector.steps=6",
+        "train.selector.warmup=0",
+        "train.selector.lr.heads=1e30",
+        "train.selector.lr.coordinates=1e30",
+        "train.checkpoint_every=1",
+    ];
+    let error = train(&config(&labels, &run, &overrides), &StopAfter::new(&[])).unwrap_err();
+    let TrainError::NonFinite { step, ref last_checkpoint, .. } = error else {
+        panic!("expected a non-finite stop, got {error}");
+    };
+    assert!(step >= 2, "the first step starts from finite weights");
+    let dir = checkpoint::last(&run.join("selector")).unwrap().expect("a checkpoint before the failure");
+    assert_eq!(checkpoint::read_state(&dir).unwrap().step, step - 1);
+    assert_eq!(last_checkpoint, &dir.display().to_string());
+    assert!(error.to_string().contains(&format!("step {step}")), "{error}");
+    assert!(dir.join(checkpoint::WEIGHTS).is_file() && dir.join(checkpoint::OPTIMIZER).is_file());
+}
+
+#[test]
+fn labels_of_another_horizon_are_refused_before_any_compute() {
+    let root = tempfile::tempdir().unwrap();
+    let labels = fixture(root.path(), 10);
+    let run = root.path().join("run");
+    let error = train(&config(&labels, &run, &[]), &StopAfter::new(&[])).unwrap_err();
+    let message = error.to_string();
+    assert!(message.contains("horizon 10") && message.contains("model.horizon"), "{message}");
+    assert!(!run.join("planner").exists(), "nothing ran");
+}

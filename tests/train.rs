@@ -1,0 +1,136 @@
+//! `sparkvla train` and `sparkvla eval offline` end to end on a generated mini dataset:
+//! a signal writes a checkpoint and exits 0, `--resume` finishes the run, the offline
+//! report lands on disk, and configuration mistakes are one-line errors.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+fn sparkvla(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_sparkvla")).args(args).output().expect("the binary runs")
+}
+
+fn ok(args: &[&str]) -> String {
+    let out = sparkvla(args);
+    assert!(out.status.success(), "sparkvla {args:?} failed: {}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8(out.stdout).unwrap()
+}
+
+/// A mixed synthetic dataset and its labels; returns the label directory.
+fn labels(dir: &Path, name: &str, seed: &str) -> String {
+    let data = dir.join(format!("{name}-data")).display().to_string();
+    ok(&["dataset", "synth", "--out", &data, "--episodes", "6", "--kind", "mixed", "--seed", seed]);
+    let out = dir.join(name).display().to_string();
+    ok(&["labels", "build", "--dataset", &data, "--out", &out, "--config", "configs/labels.toml"]);
+    out
+}
+
+fn base_overrides(train: &str, validation: &str, run: &Path) -> Vec<String> {
+    [
+        format!("data.labels={train}"),
+        format!("data.validation={validation}"),
+        format!("train.run_dir={}", run.display()),
+        "train.planner.steps=2".into(),
+        "train.planner.batch=4".into(),
+        "train.planner.warmup=1".into(),
+        "train.selector.batch=4".into(),
+        "train.selector.warmup=1".into(),
+        "train.validation_samples=16".into(),
+    ]
+    .into_iter()
+    .collect()
+}
+
+fn with_sets(mut args: Vec<String>, sets: &[String]) -> Vec<String> {
+    for set in sets {
+        args.push("--set".into());
+        args.push(set.clone());
+    }
+    args
+}
+
+fn last_step(phase_dir: &Path) -> u64 {
+    let name = std::fs::read_to_string(phase_dir.join("checkpoints/last")).unwrap();
+    name.trim().trim_start_matches("step-").parse().unwrap()
+}
+
+#[test]
+fn sigint_checkpoints_and_resume_then_offline_evaluation_finish_the_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let train = labels(dir.path(), "labels", "5");
+    let validation = labels(dir.path(), "labels-val", "6");
+    let run = dir.path().join("run");
+    let mut sets = base_overrides(&train, &validation, &run);
+    sets.extend([
+        "train.selector.steps=100000".into(),
+        "train.checkpoint_every=100000".into(),
+        "train.validate_every=0".into(),
+    ]);
+    let args = with_sets(vec!["train".into(), "--config".into(), "configs/mini.toml".into()], &sets);
+    let mut child = Command::new(env!("CARGO_BIN_EXE_sparkvla"))
+        .args(&args)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Wait until the selector has logged a few steps, then interrupt it.
+    let metrics = run.join("selector/metrics.jsonl");
+    let began = Instant::now();
+    while std::fs::read_to_string(&metrics).map_or(0, |t| t.lines().count()) < 3 {
+        assert!(began.elapsed() < Duration::from_secs(300), "the selector never started");
+        assert!(child.try_wait().unwrap().is_none(), "training exited early");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let status = Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap();
+    assert!(status.success());
+    let out = child.wait_with_output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "exit {:?}: {}", out.status, String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("stopped on request"), "{stdout}");
+    let stopped = last_step(&run.join("selector"));
+    assert!((3..100000).contains(&stopped), "checkpoint at step {stopped}");
+
+    // Finish the run two steps later.
+    let run_str = run.display().to_string();
+    let target = format!("train.selector.steps={}", stopped + 2);
+    let out = ok(&["train", "--resume", &run_str, "--set", &target]);
+    assert!(out.contains("run finished"), "{out}");
+    assert_eq!(last_step(&run.join("selector")), stopped + 2);
+    assert!(run.join("selector/loss.svg").is_file() && run.join("planner/loss.svg").is_file());
+
+    let out = ok(&["eval", "offline", "--checkpoint", &run_str, "--labels", &validation, "--batch", "16"]);
+    assert!(out.contains("Stop Acc."), "{out}");
+    let report = run.join(format!("eval/offline-step-{:07}", stopped + 2));
+    let metrics: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(report.join("metrics.json")).unwrap()).unwrap();
+    let accuracy = metrics["metrics"]["stop_accuracy"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&accuracy));
+    let histogram: u64 =
+        metrics["metrics"]["prefix_histogram"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).sum();
+    assert_eq!(histogram, metrics["metrics"]["samples"].as_u64().unwrap());
+    assert!(report.join("report.md").is_file() && report.join("prefix_histogram.svg").is_file());
+}
+
+#[test]
+fn configuration_mistakes_are_one_line_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let run: PathBuf = dir.path().join("run");
+    let cases: [(&[&str], &str); 4] = [
+        (&["--set", "train.selector.step=3"], "did you mean `train.selector.steps`"),
+        (&["--set", "data.labels=/nonexistent"], "not a label directory"),
+        (&["--set", "train.phases=[\"selector\"]"], "train.selector.planner"),
+        (&["--devices", "cuda:0,flex"], "CUDA devices only"),
+    ];
+    for (extra, expected) in cases {
+        let mut args = vec!["train", "--config", "configs/mini.toml"];
+        let run_set = format!("train.run_dir={}", run.display());
+        args.extend(["--set", &run_set]);
+        args.extend(extra);
+        let out = sparkvla(&args);
+        assert!(!out.status.success(), "{extra:?} should fail");
+        let stderr = String::from_utf8(out.stderr).unwrap();
+        assert_eq!(stderr.trim_end().lines().count(), 1, "one line: {stderr}");
+        assert!(stderr.contains(expected), "{extra:?}: {stderr}");
+    }
+    assert!(!run.join("planner").exists());
+}
