@@ -507,9 +507,9 @@ mod tests {
     #[test]
     fn overrides_reach_nested_keys() {
         let config =
-            load(&["train.selector.steps=7", "train.selector.lr.heads=0.001", "train.run_dir=runs/x"])
+            load(&["train.selector.steps=70", "train.selector.lr.heads=0.001", "train.run_dir=runs/x"])
                 .unwrap();
-        assert_eq!(config.train.selector.optimization.steps, 7);
+        assert_eq!(config.train.selector.optimization.steps, 70);
         assert_eq!(config.train.selector.lr.heads, 0.001);
         assert_eq!(config.train.run_dir, PathBuf::from("runs/x"));
     }
@@ -529,7 +529,7 @@ mod tests {
     #[test]
     fn bad_values_are_caught_before_compute() {
         for (set, field) in [
-            ("train.selector.batch=3", "train.selector.batch"),
+            ("train.selector.batch=0", "train.selector.batch"),
             ("train.phases=[\"selector\", \"planner\"]", "train.phases"),
             ("train.precision=bf16", "train.precision"),
             ("train.devices=[\"flex\", \"flex\"]", "train.devices"),
