@@ -294,7 +294,7 @@ pub fn load_module<M: ModuleSnapshot + Clone>(module: &mut M, path: &Path) -> Re
 
 /// Applies `store` to `module`; every module path that `required` selects must be filled.
 fn apply_store<M: ModuleSnapshot + Clone>(
-    selector: &mut M,
+    module: &mut M,
     store: SafetensorsStore,
     path: &Path,
     required: fn(&str) -> bool,
@@ -303,13 +303,13 @@ fn apply_store<M: ModuleSnapshot + Clone>(
         return Err(ModelError::io(path, std::io::Error::from(std::io::ErrorKind::NotFound)));
     }
     let mut store = store.validate(false);
-    let dtype = float_dtype(selector);
-    let result = selector.load_from(&mut store).map_err(|e| checkpoint_error(path, e))?;
+    let dtype = float_dtype(module);
+    let result = module.load_from(&mut store).map_err(|e| checkpoint_error(path, e))?;
     if let Some(error) = result.errors.first() {
         return Err(checkpoint_error(path, format!("{error} ({} error(s) in all)", result.errors.len())));
     }
-    // A tensor without a place means the selector differs from the one saved, e.g.
-    // LoRA factors offered to a selector without adapters: refuse rather than drop them.
+    // A tensor without a place means the module differs from the one saved, e.g.
+    // LoRA factors offered to a module without adapters: refuse rather than drop them.
     if let Some(key) = result.unused.first() {
         return Err(checkpoint_error(
             path,
@@ -319,7 +319,7 @@ fn apply_store<M: ModuleSnapshot + Clone>(
             ),
         ));
     }
-    *selector = cast_floats(selector.clone(), dtype);
+    *module = cast_floats(module.clone(), dtype);
     let missing: Vec<String> = result.missing.into_iter().map(|(k, _)| k).filter(|k| required(k)).collect();
     if !missing.is_empty() {
         return Err(ModelError::Missing { path: path.to_owned(), missing });

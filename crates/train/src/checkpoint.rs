@@ -34,6 +34,10 @@ pub struct TrainerState {
     pub steps: u64,
     /// Where the sampler is.
     pub sampler: SamplerState,
+    /// The run's seed. Initialisation is the only draw from a random generator; the
+    /// sampler and the boundary jitter are counter-based hashes of `(seed, epoch, step)`,
+    /// so the seed and `sampler` are the whole random state.
+    pub seed: u64,
     /// Samples consumed so far.
     pub samples: u64,
     /// For the selector: the planner weights it was built on.
@@ -71,6 +75,9 @@ pub fn write(
         let json = serde_json::to_vec_pretty(state).expect("trainer state serialises");
         let trainer = staging.join(TRAINER);
         std::fs::write(&trainer, json).map_err(|e| TrainError::io(&trainer, e))?;
+        // On disk before the rename makes them visible, so a power cut cannot leave a
+        // checkpoint that `last` names with empty files.
+        sync_all(&staging)?;
         let target = root.join(&name);
         if target.exists() {
             std::fs::remove_dir_all(&target).map_err(|e| TrainError::io(&target, e))?;
@@ -78,6 +85,7 @@ pub fn write(
         std::fs::rename(&staging, &target).map_err(|e| TrainError::io(&target, e))?;
         let pointer = root.join(format!(".{LAST}.partial"));
         std::fs::write(&pointer, format!("{name}\n")).map_err(|e| TrainError::io(&pointer, e))?;
+        sync_file(&pointer)?;
         std::fs::rename(&pointer, root.join(LAST)).map_err(|e| TrainError::io(root.join(LAST), e))?;
         Ok(target)
     })();
@@ -85,6 +93,21 @@ pub fn write(
         let _ = std::fs::remove_dir_all(&staging);
     }
     result
+}
+
+fn sync_file(path: &Path) -> Result<()> {
+    std::fs::File::open(path).and_then(|f| f.sync_all()).map_err(|e| TrainError::io(path, e))
+}
+
+/// Flushes every file of `dir`, then the directory itself.
+fn sync_all(dir: &Path) -> Result<()> {
+    for entry in std::fs::read_dir(dir).map_err(|e| TrainError::io(dir, e))? {
+        let path = entry.map_err(|e| TrainError::io(dir, e))?.path();
+        if path.is_file() {
+            sync_file(&path)?;
+        }
+    }
+    sync_file(dir)
 }
 
 /// The newest checkpoint of a phase directory, if any.
@@ -149,6 +172,7 @@ mod tests {
             step,
             steps: 10,
             sampler: SamplerState::default(),
+            seed: 7,
             samples: step * 4,
             planner_weights: None,
         }

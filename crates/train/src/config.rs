@@ -322,9 +322,9 @@ impl RunConfig {
         if train.phases.is_empty() {
             return invalid("train.phases", "names no phase (expected planner and/or selector)".into());
         }
-        let mut sorted = train.phases.clone();
-        sorted.dedup();
-        if sorted.len() != train.phases.len() || train.phases == [Phase::Selector, Phase::Planner] {
+        let allowed: [&[Phase]; 3] =
+            [&[Phase::Planner], &[Phase::Selector], &[Phase::Planner, Phase::Selector]];
+        if !allowed.contains(&train.phases.as_slice()) {
             return invalid(
                 "train.phases",
                 "must be [\"planner\"], [\"selector\"] or [\"planner\", \"selector\"]".into(),
@@ -531,6 +531,7 @@ mod tests {
         for (set, field) in [
             ("train.selector.batch=0", "train.selector.batch"),
             ("train.phases=[\"selector\", \"planner\"]", "train.phases"),
+            ("train.phases=[\"planner\", \"selector\", \"planner\"]", "train.phases"),
             ("train.precision=bf16", "train.precision"),
             ("train.devices=[\"flex\", \"flex\"]", "train.devices"),
             ("train.planner.warmup=100000", "train.planner.warmup"),

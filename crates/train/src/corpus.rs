@@ -1,7 +1,7 @@
 //! A label set with the datasets it was built from, checked against the model preset
 //! before any compute.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use sparkvla_data::Dataset;
 use sparkvla_data::SampleId;
@@ -14,6 +14,8 @@ use crate::error::{Result, TrainError};
 /// Labels and their datasets.
 #[derive(Debug)]
 pub struct Corpus {
+    /// The label directory.
+    pub dir: PathBuf,
     /// The label set.
     pub labels: LabelSet,
     /// Datasets by `dataset_index`.
@@ -76,7 +78,7 @@ impl Corpus {
         if labels.table.is_empty() {
             return Err(TrainError::config(dir, "holds no decision samples"));
         }
-        Ok(Self { labels, datasets })
+        Ok(Self { dir: dir.to_owned(), labels, datasets })
     }
 
     /// A loader over the corpus.

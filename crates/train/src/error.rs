@@ -9,7 +9,7 @@ use sparkvla_model::ModelError;
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
     /// A file could not be read or written.
-    #[error("{path}: {source}")]
+    #[error("{}: {source}", path.display())]
     Io {
         /// The file.
         path: PathBuf,
@@ -17,7 +17,7 @@ pub enum TrainError {
         source: std::io::Error,
     },
     /// The run configuration is not valid; caught before any compute.
-    #[error("{path}: {message}")]
+    #[error("{}: {message}", path.display())]
     Config {
         /// The configuration file (or the run directory it came from).
         path: PathBuf,
@@ -25,7 +25,7 @@ pub enum TrainError {
         message: String,
     },
     /// A checkpoint is missing, incomplete or does not fit this run.
-    #[error("checkpoint {path}: {message}")]
+    #[error("checkpoint {}: {message}", path.display())]
     Checkpoint {
         /// The checkpoint directory.
         path: PathBuf,
@@ -45,6 +45,30 @@ pub enum TrainError {
         value: f64,
         /// The newest checkpoint on disk, or a note that none was written.
         last_checkpoint: String,
+    },
+    /// A data-parallel replica failed or panicked.
+    #[error("{}", match rank { Some(rank) => format!("data-parallel training stopped: device {rank} failed (its error is above)"), None => "a data-parallel worker panicked".to_owned() })]
+    Worker {
+        /// The device that failed, when known.
+        rank: Option<usize>,
+    },
+    /// A line of `metrics.jsonl` is not a record.
+    #[error("{}: line {line}: {message}", path.display())]
+    Metrics {
+        /// The log.
+        path: PathBuf,
+        /// 1-based line number.
+        line: usize,
+        /// What is wrong.
+        message: String,
+    },
+    /// The labels cannot feed a phase.
+    #[error("{}: {message}", path.display())]
+    Labels {
+        /// The label directory.
+        path: PathBuf,
+        /// What is missing.
+        message: String,
     },
     /// The data crate failed (datasets, labels, loader).
     #[error(transparent)]

@@ -42,7 +42,8 @@ pub mod groups {
     /// LoRA factors of the context layers.
     pub const LORA: &str = r"\.lora\.";
     /// The coordinate module: everything of `pruning` but `W_v`.
-    pub const COORDINATES: &str = r"^pruning\.(queries|anchor_proj|q_proj|k_proj|v_proj|out_proj|coord_mlp)";
+    pub const COORDINATES: &str =
+        r"^pruning\.(queries|anchor_proj|q_proj|k_proj|v_proj|out_proj|coord_mlp)(\.|$)";
 }
 
 /// The selector's learning rates at one step: heads by default, LoRA and the
@@ -98,9 +99,11 @@ pub fn global_grad_norm<M: Module>(module: &M, grads: &GradientsParams) -> f64 {
     if norm.squares.is_empty() {
         return 0.0;
     }
-    // One transfer for the whole sum, in f64 on the host side of the last add.
-    let total = Tensor::cat(norm.squares, 0).sum().into_scalar::<f32>();
-    f64::from(total).sqrt()
+    // One transfer; the per-tensor sums are added in f64, so only a single tensor's
+    // sum of squares beyond f32's range reads as infinite.
+    let sums = Tensor::cat(norm.squares, 0).into_data().convert::<f32>();
+    let sums: Vec<f32> = sums.try_to_vec::<f32>().expect("f32 sums");
+    sums.iter().map(|&s| f64::from(s)).sum::<f64>().sqrt()
 }
 
 /// Scales every gradient by `scale`.
@@ -183,6 +186,44 @@ mod tests {
         for (b, a) in before.iter().zip(&after) {
             assert!((b * factor - a).abs() <= 1e-5 * b.abs().max(1.0), "{b} * {factor} != {a}");
         }
+    }
+
+    #[test]
+    fn selector_parameters_get_their_groups_rate() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/mini.toml");
+        let preset = sparkvla_model::ModelPreset::from_file(&path).unwrap();
+        let selector = preset.selector_config().init(&Device::flex()).with_lora(&preset.lora);
+        struct Paths(Vec<String>, Vec<(String, ParamId)>);
+        impl ModuleVisitor for Paths {
+            fn enter_module(&mut self, name: &str, _container: &str) {
+                self.0.push(name.to_owned());
+            }
+            fn exit_module(&mut self, _name: &str, _container: &str) {
+                self.0.pop();
+            }
+            fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+                self.1.push((self.0.join("."), param.id));
+            }
+        }
+        let mut paths = Paths(Vec::new(), Vec::new());
+        selector.visit(&mut paths);
+        let rates = SelectorRates { lora: 1.0, heads: 2.0, coordinates: 3.0 };
+        let policy = selector_rates(&rates, 0.5);
+        let mut seen = [0; 3];
+        for (path, id) in &paths.1 {
+            let expected = if path.contains(".lora.") {
+                seen[0] += 1;
+                0.5
+            } else if path.starts_with("pruning.") && !path.starts_with("pruning.w_v.") {
+                seen[1] += 1;
+                1.5
+            } else {
+                seen[2] += 1;
+                1.0
+            };
+            assert_eq!(policy.lr_from_param(*id, Some(path)), expected, "{path}");
+        }
+        assert!(seen.iter().all(|&n| n > 0), "every group has parameters: {seen:?}");
     }
 
     #[test]

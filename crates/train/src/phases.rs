@@ -42,13 +42,6 @@ impl<'a> PlannerPhaseModel<'a> {
     /// Checks the phase's inputs.
     pub fn prepare(context: &PhaseContext<'a>) -> Result<Self> {
         let config = context.config;
-        let init = &config.train.planner.init;
-        if init != "scratch" && !Path::new(init).is_file() {
-            return Err(TrainError::config(
-                "train.planner.init",
-                format!("{init} is neither `scratch` nor a safetensors file"),
-            ));
-        }
         Ok(Self {
             config,
             planner: config.model.planner_config(),
@@ -174,6 +167,7 @@ impl PhaseModel for PlannerPhaseModel<'_> {
 /// penultimate state at the end of the annotated command, from the segment's onset.
 #[derive(Debug, Clone, Default)]
 pub struct AnchorSources {
+    labels: PathBuf,
     width: usize,
     by_segment: HashMap<(u32, i64, i64), Vec<f32>>,
 }
@@ -220,7 +214,7 @@ impl AnchorSources {
             }
             Ok(())
         })?;
-        Ok(Self { width, by_segment })
+        Ok(Self { labels: corpus.dir.clone(), width, by_segment })
     }
 
     /// The anchor pools of a batch: each sample's subtasks so far, in order.
@@ -236,14 +230,12 @@ impl AnchorSources {
             for j in 0..longest {
                 if j < k {
                     let key = (s.dataset_index.get(), s.episode_index.get(), j as i64);
-                    let source = self.by_segment.get(&key).ok_or_else(|| {
-                        TrainError::config(
-                            "data.labels",
-                            format!(
-                                "dataset {} episode {} segment {j} has no decision samples, so the anchor history of {} is unknown",
-                                key.0, key.1, s.sample_id
-                            ),
-                        )
+                    let source = self.by_segment.get(&key).ok_or_else(|| TrainError::Labels {
+                        path: self.labels.clone(),
+                        message: format!(
+                            "dataset {} episode {} segment {j} has no decision samples, so the anchor history of {} is unknown",
+                            key.0, key.1, s.sample_id
+                        ),
                     })?;
                     values.extend_from_slice(source);
                 } else {
@@ -273,6 +265,8 @@ impl PlannerSource {
     /// Resolves a planner checkpoint, phase or run directory.
     pub fn resolve(path: &Path) -> Result<Self> {
         let checkpoint = checkpoint::resolve(path, Phase::Planner)?;
+        // Absolute, so a selector checkpoint names its planner from any directory.
+        let checkpoint = std::fs::canonicalize(&checkpoint).map_err(|e| TrainError::io(&checkpoint, e))?;
         let state = checkpoint::read_state(&checkpoint)?;
         if state.phase != Phase::Planner {
             return Err(TrainError::checkpoint(
@@ -319,6 +313,21 @@ impl<'a> SelectorPhaseModel<'a> {
             config.train.selector.planner.clone()
         };
         let planner_source = PlannerSource::resolve(&path)?;
+        // A resumed selector keeps the planner it was built on: its frozen backbone and
+        // anchors must not change under it (e.g. after the planner phase was extended).
+        if let Some(last) = checkpoint::last(&context.dir)?
+            && let Some(built_on) = checkpoint::read_state(&last)?.planner_weights
+            && built_on != planner_source.checkpoint
+        {
+            return Err(TrainError::checkpoint(
+                &last,
+                format!(
+                    "was trained on the planner {}, but the planner now resolves to {}; start the selector in a new run",
+                    built_on.display(),
+                    planner_source.checkpoint.display()
+                ),
+            ));
+        }
         let device = context.devices[0].clone().inner();
         let planner = planner_source.load(&config.model, &device)?;
         let batch = context.optimization().batch / context.optimization().accumulation;

@@ -10,8 +10,8 @@
 //! writes logs, validations and checkpoints.
 
 use std::path::{Path, PathBuf};
+use std::sync::Barrier;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Barrier, Mutex};
 use std::time::Instant;
 
 use burn::module::{Module, ModuleMapper, Param};
@@ -22,7 +22,6 @@ use burn::tensor::{Device, Tensor};
 use serde::Serialize;
 use sparkvla_data::loader::{DecisionLoader, DecisionSample};
 use sparkvla_data::sampler::{MixedSampler, SamplerConfig};
-use sparkvla_model::device::DeviceKind;
 use sparkvla_model::tokenizer::CommandTokenizer;
 
 use crate::checkpoint::{self, TrainerState};
@@ -96,6 +95,12 @@ pub fn train(config: &RunConfig, monitor: &dyn Monitor, stop: &AtomicBool) -> Re
             "already holds a run (config.toml); continue it with `--resume` or choose another `train.run_dir`",
         ));
     }
+    // Without a config.toml nothing of a run is there; a tokenizer left by an earlier
+    // start that failed its checks is not this run's.
+    let stale = config.train.run_dir.join(TOKENIZER);
+    if stale.is_file() {
+        std::fs::remove_file(&stale).map_err(|e| TrainError::io(&stale, e))?;
+    }
     run(config, true, monitor, stop)
 }
 
@@ -124,8 +129,8 @@ fn run(
     monitor: &dyn Monitor,
     stop: &AtomicBool,
 ) -> Result<RunSummary> {
-    let kinds = config.devices()?;
-    let devices: Vec<Device> = kinds
+    let devices: Vec<Device> = config
+        .devices()?
         .iter()
         .map(|kind| {
             kind.device()
@@ -139,6 +144,7 @@ fn run(
     } else {
         Some(Corpus::open(&config.data.validation, &config.model)?)
     };
+    preflight(config)?;
     let run_dir = &config.train.run_dir;
     std::fs::create_dir_all(run_dir).map_err(|e| TrainError::io(run_dir, e))?;
     let tokenizer = run_tokenizer(config, &corpus, validation.as_ref())?;
@@ -156,7 +162,6 @@ fn run(
             validation: validation.as_ref(),
             tokenizer: &tokenizer,
             devices: &devices,
-            kinds: &kinds,
             monitor,
             stop,
         };
@@ -164,13 +169,39 @@ fn run(
             Phase::Planner => context.run(PlannerPhaseModel::prepare(&context)?)?,
             Phase::Selector => context.run(SelectorPhaseModel::prepare(&context)?)?,
         };
-        let interrupted = summary.interrupted;
+        let interrupted = summary.interrupted || stop.load(Ordering::SeqCst);
         phases.push(summary);
         if interrupted {
+            if let Some(last) = phases.last_mut() {
+                last.interrupted = true;
+            }
             break;
         }
     }
     Ok(RunSummary { run_dir: config.train.run_dir.clone(), phases })
+}
+
+/// The checks of each phase's inputs that need files, before anything is written.
+fn preflight(config: &RunConfig) -> Result<()> {
+    let phases = &config.train.phases;
+    let init = &config.train.planner.init;
+    if phases.contains(&Phase::Planner) && init != "scratch" && !Path::new(init).is_file() {
+        return Err(TrainError::config(
+            "train.planner.init",
+            format!("{init} is neither `scratch` nor a safetensors file"),
+        ));
+    }
+    let tokenizer = &config.train.planner.tokenizer;
+    if phases.contains(&Phase::Planner) && tokenizer != "word-level" && !Path::new(tokenizer).is_file() {
+        return Err(TrainError::config(
+            "train.planner.tokenizer",
+            format!("{tokenizer} is neither `word-level` nor a tokenizer.json"),
+        ));
+    }
+    if phases.contains(&Phase::Selector) && !config.train.selector.planner.as_os_str().is_empty() {
+        crate::phases::PlannerSource::resolve(&config.train.selector.planner)?;
+    }
+    Ok(())
 }
 
 /// The run's tokenizer: saved in the run directory on first use, read back after.
@@ -180,9 +211,12 @@ fn run_tokenizer(
     validation: Option<&Corpus>,
 ) -> Result<CommandTokenizer> {
     let path = config.train.run_dir.join(TOKENIZER);
-    let tokenizer = if path.is_file() {
-        CommandTokenizer::from_file(&path)?
-    } else {
+    if path.is_file() {
+        let tokenizer = CommandTokenizer::from_file(&path)?;
+        check_vocabulary(config, &tokenizer, &path)?;
+        return Ok(tokenizer);
+    }
+    {
         let tokenizer = match config.train.planner.tokenizer.as_str() {
             "word-level" => {
                 let mut texts = Vec::new();
@@ -201,20 +235,25 @@ fn run_tokenizer(
             }
             file => CommandTokenizer::from_file(Path::new(file))?,
         };
+        check_vocabulary(config, &tokenizer, &path)?;
         tokenizer.save(&path)?;
-        tokenizer
-    };
+        Ok(tokenizer)
+    }
+}
+
+/// A tokenizer whose ids the backbone's embedding cannot hold is refused.
+fn check_vocabulary(config: &RunConfig, tokenizer: &CommandTokenizer, path: &Path) -> Result<()> {
     let vocab = config.model.backbone.vocab_size;
     if tokenizer.vocab_size() > vocab {
         return Err(TrainError::config(
-            &path,
+            path,
             format!(
                 "the tokenizer has {} tokens, more than `model.backbone.vocab_size` = {vocab}",
                 tokenizer.vocab_size()
             ),
         ));
     }
-    Ok(tokenizer)
+    Ok(())
 }
 
 /// Everything a phase runs with.
@@ -233,7 +272,6 @@ pub struct PhaseContext<'a> {
     pub tokenizer: &'a CommandTokenizer,
     /// Devices, autodiff-enabled.
     pub devices: &'a [Device],
-    kinds: &'a [DeviceKind],
     monitor: &'a dyn Monitor,
     stop: &'a AtomicBool,
 }
@@ -282,10 +320,14 @@ pub trait PhaseModel: Sync {
 
 /// Shared between data-parallel workers: the decision to stop, taken by device 0
 /// between two barriers so every replica leaves at the same step.
+///
+/// An error that only some replicas meet before the gradient all-reduce (a sample
+/// that fails to load) leaves the others waiting inside `backward`; inputs are
+/// checked before the loop so that this is rare, and such a run must be killed.
 struct Control {
     barrier: Barrier,
     halt: AtomicBool,
-    fault: Mutex<Option<TrainError>>,
+    failed: AtomicBool,
 }
 
 impl PhaseContext<'_> {
@@ -294,7 +336,7 @@ impl PhaseContext<'_> {
         self.config.optimization(self.phase)
     }
 
-    fn run<P: PhaseModel>(&self, model: P) -> Result<PhaseSummary> {
+    fn run<P: PhaseModel>(&self, phase: P) -> Result<PhaseSummary> {
         std::fs::create_dir_all(&self.dir).map_err(|e| TrainError::io(&self.dir, e))?;
         let optimization = self.optimization().clone();
         let start = checkpoint::last(&self.dir)?;
@@ -308,6 +350,17 @@ impl PhaseContext<'_> {
                 format!(
                     "is step {} of a {} phase; this run's {} phase has {} steps",
                     state.step, state.phase, self.phase, optimization.steps
+                ),
+            ));
+        }
+        if let Some(state) = &start_state
+            && state.seed != self.config.train.seed
+        {
+            return Err(TrainError::checkpoint(
+                start.as_deref().unwrap_or(&self.dir),
+                format!(
+                    "was trained with seed {}, the run's `train.seed` is {}",
+                    state.seed, self.config.train.seed
                 ),
             ));
         }
@@ -330,18 +383,22 @@ impl PhaseContext<'_> {
                 interrupted: false,
             });
         }
+        // One model, copied to every replica: fresh heads and adapters are drawn once.
+        let first = &self.devices[0];
+        first.seed(self.config.train.seed);
+        let model = match &start {
+            Some(dir) => phase.load(first, &dir.join(checkpoint::WEIGHTS))?,
+            None => phase.initial(first)?,
+        };
         let world = self.devices.len();
-        let control =
-            Control { barrier: Barrier::new(world), halt: AtomicBool::new(false), fault: Mutex::new(None) };
+        let control = Control {
+            barrier: Barrier::new(world),
+            halt: AtomicBool::new(false),
+            failed: AtomicBool::new(false),
+        };
         let summary = if world == 1 {
-            self.worker(&model, 0, &start, &start_state, &control)?
+            self.worker(&phase, model, 0, &start, &start_state, &control)?
         } else {
-            if self.kinds.iter().any(|k| !matches!(k, DeviceKind::Cuda(_))) {
-                return Err(TrainError::config(
-                    "train.devices",
-                    "data-parallel training runs on CUDA devices only",
-                ));
-            }
             let _context = DistributedContext::init(
                 self.devices.to_vec(),
                 DistributedConfig { all_reduce_op: ReduceOperation::Mean },
@@ -349,20 +406,17 @@ impl PhaseContext<'_> {
             let results: Vec<Result<Option<PhaseSummary>>> = std::thread::scope(|scope| {
                 let handles: Vec<_> = (0..world)
                     .map(|rank| {
-                        let (model, start, start_state, control) = (&model, &start, &start_state, &control);
+                        let replica = model.clone().fork(&self.devices[rank]);
+                        let (phase, start, start_state, control) = (&phase, &start, &start_state, &control);
                         scope.spawn(move || {
-                            self.worker(model, rank, start, start_state, control)
+                            self.worker(phase, replica, rank, start, start_state, control)
                                 .map(|s| (rank == 0).then_some(s))
                         })
                     })
                     .collect();
                 handles
                     .into_iter()
-                    .map(|h| {
-                        h.join().unwrap_or_else(|_| {
-                            Err(TrainError::config("train.devices", "a data-parallel worker panicked"))
-                        })
-                    })
+                    .map(|h| h.join().unwrap_or_else(|_| Err(TrainError::Worker { rank: None })))
                     .collect()
             });
             let mut summary = None;
@@ -380,6 +434,7 @@ impl PhaseContext<'_> {
     fn worker<P: PhaseModel>(
         &self,
         phase: &P,
+        mut model: P::Model,
         rank: usize,
         start: &Option<PathBuf>,
         start_state: &Option<TrainerState>,
@@ -389,11 +444,6 @@ impl PhaseContext<'_> {
         let world = self.devices.len();
         let leader = rank == 0;
         let o = self.optimization().clone();
-        device.seed(self.config.train.seed);
-        let mut model = match start {
-            Some(dir) => phase.load(device, &dir.join(checkpoint::WEIGHTS))?,
-            None => phase.initial(device)?,
-        };
         let mut optimizer: ModuleOptimizer = adamw(o.weight_decay);
         if let Some(dir) = start {
             let path = dir.join(checkpoint::OPTIMIZER);
@@ -525,6 +575,7 @@ impl PhaseContext<'_> {
                     step,
                     steps: o.steps,
                     sampler: sampler.state(),
+                    seed: self.config.train.seed,
                     samples: samples_seen,
                     planner_weights: None,
                 };
@@ -542,18 +593,13 @@ impl PhaseContext<'_> {
                 }
             }
             if world > 1 {
-                // A failure on device 0 reaches every replica at the same barrier.
-                if let Some(e) = failure.take() {
-                    *control.fault.lock().unwrap_or_else(|p| p.into_inner()) = Some(e);
+                // A failed checkpoint on device 0 stops every replica at the same barrier.
+                if failure.is_some() {
+                    control.failed.store(true, Ordering::SeqCst);
                 }
                 control.barrier.wait();
-                let mut fault = control.fault.lock().unwrap_or_else(|p| p.into_inner());
-                if fault.is_some() {
-                    return Err(if leader {
-                        fault.take().expect("checked")
-                    } else {
-                        TrainError::config("train.devices", "device 0 failed; see its error")
-                    });
+                if control.failed.load(Ordering::SeqCst) {
+                    return Err(failure.unwrap_or(TrainError::Worker { rank: Some(0) }));
                 }
             }
             if let Some(e) = failure {
