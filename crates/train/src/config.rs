@@ -469,10 +469,15 @@ fn apply_override(value: &mut toml::Value, schema: &toml::Value, assignment: &st
         };
         let table = here.as_table_mut().ok_or_else(|| format!("--set `{key}`: `{prefix}` is not a table"))?;
         if i + 1 == parts.len() {
-            // Paths stay strings even when they look like numbers.
-            let parsed = match (next_known, &parsed) {
+            // Paths stay strings even when they look like numbers; integers may stand
+            // for floats; any other mismatch is named here, with the key.
+            let parsed = match (next_known, parsed) {
                 (toml::Value::String(_), v) if !v.is_str() => toml::Value::String(raw.to_owned()),
-                _ => parsed.clone(),
+                (toml::Value::Float(_), toml::Value::Integer(i)) => toml::Value::Float(i as f64),
+                (known, v) if known.same_type(&v) => v,
+                (known, _) => {
+                    return Err(format!("--set `{key}`: expected {}, got `{raw}`", known.type_str()));
+                }
             };
             table.insert(part.to_string(), parsed);
             return Ok(());
@@ -512,6 +517,13 @@ mod tests {
         assert_eq!(config.train.selector.optimization.steps, 70);
         assert_eq!(config.train.selector.lr.heads, 0.001);
         assert_eq!(config.train.run_dir, PathBuf::from("runs/x"));
+    }
+
+    #[test]
+    fn an_override_of_the_wrong_type_names_its_key() {
+        let message = load(&["train.selector.steps=abc"]).unwrap_err().to_string();
+        assert!(message.contains("train.selector.steps") && message.contains("integer"), "{message}");
+        assert_eq!(load(&["train.selector.lambda_stop=2"]).unwrap().train.selector.lambda_stop, 2.0);
     }
 
     #[test]
