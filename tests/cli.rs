@@ -1,17 +1,9 @@
 //! End-to-end tests of the `sparkvla` binary on small generated datasets.
 
 use std::path::Path;
-use std::process::{Command, Output};
 
-fn sparkvla(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_sparkvla")).args(args).output().expect("the binary runs")
-}
-
-fn ok(args: &[&str]) -> String {
-    let out = sparkvla(args);
-    assert!(out.status.success(), "sparkvla {args:?} failed: {}", String::from_utf8_lossy(&out.stderr));
-    String::from_utf8(out.stdout).unwrap()
-}
+mod common;
+use common::{ok, sparkvla};
 
 fn fails(args: &[&str]) -> String {
     let out = sparkvla(args);

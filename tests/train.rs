@@ -3,18 +3,11 @@
 //! report lands on disk, and configuration mistakes are one-line errors.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-fn sparkvla(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_sparkvla")).args(args).output().expect("the binary runs")
-}
-
-fn ok(args: &[&str]) -> String {
-    let out = sparkvla(args);
-    assert!(out.status.success(), "sparkvla {args:?} failed: {}", String::from_utf8_lossy(&out.stderr));
-    String::from_utf8(out.stdout).unwrap()
-}
+mod common;
+use common::{ok, sparkvla};
 
 /// A mixed synthetic dataset and its labels; returns the label directory.
 fn labels(dir: &Path, name: &str, seed: &str) -> String {

@@ -152,6 +152,16 @@ pub fn resolve(path: &Path, phase: Phase) -> Result<PathBuf> {
     ))
 }
 
+/// As [`resolve`], with the checkpoint's state, refusing one of another phase.
+pub fn resolve_state(path: &Path, phase: Phase) -> Result<(PathBuf, TrainerState)> {
+    let dir = resolve(path, phase)?;
+    let state = read_state(&dir)?;
+    if state.phase != phase {
+        return Err(TrainError::checkpoint(&dir, format!("is a {} checkpoint, not a {phase}", state.phase)));
+    }
+    Ok((dir, state))
+}
+
 /// The run directory a checkpoint belongs to (`RUN/PHASE/checkpoints/step-…`).
 pub fn run_dir_of(checkpoint: &Path) -> Result<PathBuf> {
     checkpoint

@@ -224,18 +224,8 @@ impl RunConfig {
         }
         let text = toml::to_string(&value).expect("a parsed value serialises");
         let model = ModelPreset::from_toml_str(&text, path)?;
-        let data: DataConfig = rest
-            .get("data")
-            .cloned()
-            .expect("checked above")
-            .try_into()
-            .map_err(|e: toml::de::Error| error(format!("[data]: {}", e.message())))?;
-        let train: TrainConfig = rest
-            .get("train")
-            .cloned()
-            .expect("checked above")
-            .try_into()
-            .map_err(|e: toml::de::Error| error(format!("[train]: {}", e.message())))?;
+        let data: DataConfig = section(&rest, "data").map_err(error)?;
+        let train: TrainConfig = section(&rest, "train").map_err(error)?;
         let config = Self { model, data, train };
         config.validate(path)?;
         Ok(config)
@@ -440,6 +430,16 @@ impl RunConfig {
         }
         Ok(())
     }
+}
+
+/// The top-level table `name` of `value` (present: keys were checked) as `T`.
+fn section<T: serde::de::DeserializeOwned>(value: &toml::Value, name: &str) -> Result<T, String> {
+    value
+        .get(name)
+        .cloned()
+        .expect("checked against the schema")
+        .try_into()
+        .map_err(|e: toml::de::Error| format!("[{name}]: {}", e.message()))
 }
 
 /// Applies one `key=value` override to `value`; the key must exist in `schema`.

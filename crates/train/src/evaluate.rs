@@ -66,14 +66,7 @@ pub fn evaluate_offline(
     device: &Device,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<OfflineReport> {
-    let dir = checkpoint::resolve(checkpoint, Phase::Selector)?;
-    let state = checkpoint::read_state(&dir)?;
-    if state.phase != Phase::Selector {
-        return Err(TrainError::checkpoint(
-            &dir,
-            format!("is a {} checkpoint; offline evaluation scores a selector", state.phase),
-        ));
-    }
+    let (dir, state) = checkpoint::resolve_state(checkpoint, Phase::Selector)?;
     let run = checkpoint::run_dir_of(&dir)?;
     let config = RunConfig::load(&run.join(CONFIG), &[])?;
     let planner_dir = state

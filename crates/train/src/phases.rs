@@ -264,16 +264,9 @@ pub struct PlannerSource {
 impl PlannerSource {
     /// Resolves a planner checkpoint, phase or run directory.
     pub fn resolve(path: &Path) -> Result<Self> {
-        let checkpoint = checkpoint::resolve(path, Phase::Planner)?;
+        let (checkpoint, _) = checkpoint::resolve_state(path, Phase::Planner)?;
         // Absolute, so a selector checkpoint names its planner from any directory.
         let checkpoint = std::fs::canonicalize(&checkpoint).map_err(|e| TrainError::io(&checkpoint, e))?;
-        let state = checkpoint::read_state(&checkpoint)?;
-        if state.phase != Phase::Planner {
-            return Err(TrainError::checkpoint(
-                &checkpoint,
-                format!("is a {} checkpoint, not a planner", state.phase),
-            ));
-        }
         let run = checkpoint::run_dir_of(&checkpoint)?;
         let run_config = RunConfig::load(&run.join(crate::trainer::CONFIG), &[])?;
         let tokenizer = CommandTokenizer::from_file(&run.join(TOKENIZER))?;

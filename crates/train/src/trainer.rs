@@ -531,8 +531,8 @@ impl PhaseContext<'_> {
             model = optimizer.step(lr, model, grads);
             step += 1;
             samples_seen += o.batch as u64;
-            let mut parts = sums.iter().map(|&(n, v)| (n, v / o.accumulation as f64));
-            let mut part = |name: &str| parts.by_ref().find(|(n, _)| *n == name).map(|(_, v)| v);
+            let part =
+                |name: &str| sums.iter().find(|(n, _)| *n == name).map(|&(_, v)| v / o.accumulation as f64);
             let record = StepRecord {
                 phase: self.phase,
                 step,
