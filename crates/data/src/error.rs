@@ -174,3 +174,35 @@ impl DataError {
 
 /// Result alias of the data crate.
 pub type Result<T, E = DataError> = std::result::Result<T, E>;
+
+/// Collects a parallel computation's results in order and returns the earliest error.
+///
+/// Collecting straight into `Result` would stop at whichever failure a worker thread reached
+/// first, so the same bad input could be reported at a different frame or episode each run.
+pub(crate) fn collect_in_order<T: Send>(
+    results: impl rayon::iter::IndexedParallelIterator<Item = Result<T>>,
+) -> Result<Vec<T>> {
+    results.collect::<Vec<_>>().into_iter().collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rayon::prelude::*;
+
+    #[test]
+    fn parallel_failures_report_the_earliest_item() {
+        for _ in 0..20 {
+            let failing = (0..4096usize).into_par_iter().map(|i| {
+                // Later items fail fast; the earliest one does a little work first, so a
+                // short-circuiting collect would usually see another item's error first.
+                if i == 0 {
+                    std::thread::sleep(std::time::Duration::from_millis(2));
+                }
+                Err::<(), _>(DataError::invalid(Origin::file("x"), format!("item {i}")))
+            });
+            let error = collect_in_order(failing).unwrap_err().to_string();
+            assert!(error.ends_with("item 0"), "{error}");
+        }
+    }
+}

@@ -5,7 +5,7 @@
 //! `chunk [H, d_a]` (zero past the record's end, see `chunk_valid [H]`), `state [d_s]`,
 //! `images [C]` of `[h, w, 3]` RGB8.
 
-use crate::error::{DataError, Origin, Result};
+use crate::error::{DataError, Origin, Result, collect_in_order};
 use crate::ids::{DatasetIndex, EpisodeIndex, SampleId};
 use crate::keys;
 use crate::labels::{DecisionSampleRef, LabelConfig, LabelSet, Priorities};
@@ -157,7 +157,7 @@ impl<'a> DecisionLoader<'a> {
 
     /// Loads samples in parallel; the result keeps the order of `draws` (`(id, epoch)`).
     pub fn load(&self, draws: &[(SampleId, u64)]) -> Result<Vec<DecisionSample>> {
-        draws.par_iter().map(|&(id, epoch)| self.load_one(id, epoch)).collect()
+        collect_in_order(draws.par_iter().map(|&(id, epoch)| self.load_one(id, epoch)))
     }
 
     fn episode(&self, dataset: DatasetIndex, episode: EpisodeIndex) -> Result<Arc<EpisodeFrames>> {

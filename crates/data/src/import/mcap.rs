@@ -13,7 +13,7 @@ use super::messages::{
     CompressedImage, Encoding, Float32MultiArray, Float64MultiArray, Image, JointState, MessageType,
     StringMsg, decode, decode_with_bytes,
 };
-use crate::error::{DataError, Origin, Result};
+use crate::error::{DataError, Origin, Result, collect_in_order};
 use crate::keys;
 use crate::lerobot::{CameraSpec, DatasetSpec, DatasetWriter, Episode, SegmentSpec};
 use crate::loader::encode_png;
@@ -575,25 +575,23 @@ impl<'a> McapImporter<'a> {
         for camera in &map.cameras {
             let stream = &messages.streams[&camera.topic];
             let picks = &chosen[camera.topic.as_str()];
-            let frames_png: Vec<Vec<u8>> = picks
-                .par_iter()
-                .map(|&m| {
-                    let at = || Origin::file(path).field(camera.topic.clone());
-                    let payload = &stream.payloads[m];
-                    let decoded = match stream.kind {
-                        MessageType::Image => decode_with_bytes::<Image>(stream.encoding, payload)
-                            .and_then(|msg| decode_raw(&msg)),
-                        _ => decode_with_bytes::<CompressedImage>(stream.encoding, payload)
-                            .and_then(|msg| decode_compressed(&msg)),
+            let frames_png: Vec<Vec<u8>> = collect_in_order(picks.par_iter().map(|&m| {
+                let at = || Origin::file(path).field(camera.topic.clone());
+                let payload = &stream.payloads[m];
+                let decoded = match stream.kind {
+                    MessageType::Image => {
+                        decode_with_bytes::<Image>(stream.encoding, payload).and_then(|msg| decode_raw(&msg))
                     }
-                    .map_err(|reason| {
-                        DataError::invalid(at(), format!("{}: {reason}", at_time(stream.times[m], first)))
-                    })?;
-                    let fitted = fit(decoded, camera.width, camera.height);
-                    encode_png(camera.width, camera.height, fitted.as_raw())
-                        .map_err(|source| DataError::Image { at: at(), source: Box::new(source) })
-                })
-                .collect::<Result<_>>()?;
+                    _ => decode_with_bytes::<CompressedImage>(stream.encoding, payload)
+                        .and_then(|msg| decode_compressed(&msg)),
+                }
+                .map_err(|reason| {
+                    DataError::invalid(at(), format!("{}: {reason}", at_time(stream.times[m], first)))
+                })?;
+                let fitted = fit(decoded, camera.width, camera.height);
+                encode_png(camera.width, camera.height, fitted.as_raw())
+                    .map_err(|source| DataError::Image { at: at(), source: Box::new(source) })
+            }))?;
             images.push(frames_png);
         }
 

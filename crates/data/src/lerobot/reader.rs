@@ -19,7 +19,7 @@ use super::columns::{
     string_values,
 };
 use super::info::{CodebaseVersion, Dtype, Info, expand_path_template};
-use crate::error::{DataError, Origin, Result};
+use crate::error::{DataError, Origin, Result, collect_in_order};
 use crate::files::files_below;
 use crate::ids::{EpisodeIndex, TaskIndex};
 use crate::keys;
@@ -437,7 +437,7 @@ impl Dataset {
     pub fn compute_stats(&self) -> Result<Stats> {
         use rayon::prelude::*;
         let frames: Vec<EpisodeFrames> =
-            self.episodes.par_iter().map(|e| self.read_episode(e.index)).collect::<Result<_>>()?;
+            collect_in_order(self.episodes.par_iter().map(|e| self.read_episode(e.index)))?;
         let state: Vec<f32> = frames.iter().flat_map(|f| f.state.iter().copied()).collect();
         let action: Vec<f32> = frames.iter().flat_map(|f| f.action.iter().copied()).collect();
         Ok(Stats(BTreeMap::from([
