@@ -28,6 +28,8 @@ enum Command {
     /// Create and inspect datasets.
     #[command(subcommand)]
     Dataset(commands::dataset::DatasetCommand),
+    /// Record demonstrations or rollouts in the MuJoCo suite.
+    Collect(commands::collect::CollectArgs),
     /// Train the planner and the selector (the phases of a run configuration).
     Train(commands::train::TrainArgs),
     /// Evaluate selector checkpoints.
@@ -46,6 +48,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Labels(command) => commands::labels::run(command),
         Command::Dataset(command) => commands::dataset::run(command),
         Command::Import(command) => commands::import::run(command),
+        Command::Collect(args) => commands::collect::run(args),
         Command::Train(args) => commands::train::run(args),
         Command::Eval(command) => commands::eval::run(command),
         Command::Bench(command) => commands::bench::run(command),

@@ -28,6 +28,9 @@ pub enum BenchCommand {
     Scorer(super::bench_model::ScorerBench),
     /// Time a training step of the whole selector and the latency of one decision.
     Selector(super::bench_model::SelectorBench),
+    /// Control steps per second of the MuJoCo suite with both cameras rendered, and
+    /// selector decisions per second.
+    Rollout(super::bench_rollout::RolloutBench),
 }
 
 #[derive(Debug, Args)]
@@ -93,6 +96,7 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Loader(args) => loader(args),
         BenchCommand::Import(args) => import(args),
         BenchCommand::Scorer(args) => super::bench_model::scorer(args),
+        BenchCommand::Rollout(args) => super::bench_rollout::rollout(args),
         BenchCommand::Selector(args) => super::bench_model::selector(args),
     }
 }

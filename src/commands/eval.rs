@@ -1,4 +1,5 @@
-//! `sparkvla eval`: offline metrics of a selector checkpoint on held-out labels.
+//! `sparkvla eval`: offline metrics of a selector checkpoint on held-out labels, and the
+//! closed loop in the MuJoCo suite (`eval_sim`).
 
 use std::path::PathBuf;
 
@@ -15,6 +16,10 @@ use crate::progress;
 pub enum EvalCommand {
     /// Stop accuracy, ranking accuracy, covering and overshoot on held-out labels.
     Offline(OfflineArgs),
+    /// Closed-loop success on the robocerebra-mini conditions, with the baselines.
+    Sim(super::eval_sim::SimArgs),
+    /// Merge the results of several `eval sim` directories (shards or policies).
+    Merge(super::eval_sim::MergeArgs),
 }
 
 /// `sparkvla eval offline`.
@@ -41,6 +46,8 @@ pub struct OfflineArgs {
 pub fn run(command: EvalCommand) -> anyhow::Result<()> {
     match command {
         EvalCommand::Offline(args) => offline(args),
+        EvalCommand::Sim(args) => super::eval_sim::sim(args),
+        EvalCommand::Merge(args) => super::eval_sim::merge(args),
     }
 }
 

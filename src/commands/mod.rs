@@ -2,8 +2,16 @@
 
 pub mod bench;
 pub mod bench_model;
+pub mod bench_rollout;
+pub mod collect;
 pub mod dataset;
 pub mod eval;
+pub mod eval_sim;
 pub mod import;
 pub mod labels;
 pub mod train;
+
+/// Cores of this machine (parallel episodes by default).
+pub fn cores() -> usize {
+    std::thread::available_parallelism().map_or(1, usize::from)
+}

@@ -1,0 +1,277 @@
+//! The closed loop of the supplement's Algorithm 2, and the baselines run in the same
+//! harness with the same executor, cases and step budget.
+//!
+//! Per subtask `k`: the planner gives `c_k` (and its anchor); at every decision boundary the
+//! executor proposes a chunk `A_t` from a fresh observation, the policy picks STOP or a
+//! prefix `n`; a prefix runs `n` actions and the loop re-observes; a STOP (confirmed by the
+//! configured window for learned policies) moves to subtask `k + 1`. The episode ends after
+//! the last subtask's STOP or at the step bound.
+
+use crate::condition::{Condition, RANDOMIZATION_DELAY, Randomizer};
+use crate::config::SuiteConfig;
+use crate::error::{EvalError, Result};
+use crate::executor::{Executor, ExecutorNoise, ScriptedExecutor};
+use crate::policy::TrainedModels;
+use crate::results::{DecisionRecord, EpisodeKey, EpisodeResult};
+use crate::rng::Rng;
+use crate::sim::Sim;
+use crate::skill;
+use crate::task::{Progress, Task};
+use burn::tensor::Tensor;
+use std::time::Instant;
+
+/// Which policy ends subtasks and sizes prefixes.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Baseline {
+    /// The unified stop-aware selector (the method).
+    Selector,
+    /// A fixed prefix of `n` actions, ended by the goal predicate (an oracle stop).
+    FixedOracle(usize),
+    /// The scripted expert: the noise-free executor replanned every step with oracle stops,
+    /// a reference for how solvable the cases are.
+    Expert,
+}
+
+impl Baseline {
+    /// Parses `selector`, `expert` or `fixed-N-oracle`.
+    pub fn parse(text: &str) -> std::result::Result<Self, String> {
+        match text {
+            "selector" => Ok(Self::Selector),
+            "expert" => Ok(Self::Expert),
+            _ => text
+                .strip_prefix("fixed-")
+                .and_then(|rest| rest.strip_suffix("-oracle"))
+                .and_then(|n| n.parse::<usize>().ok())
+                .filter(|&n| n > 0)
+                .map(Self::FixedOracle)
+                .ok_or_else(|| format!("unknown baseline {text:?} (expected selector, expert or fixed-N-oracle, e.g. fixed-25-oracle)")),
+        }
+    }
+
+    /// The name in results and reports.
+    pub fn name(&self) -> String {
+        match self {
+            Self::Selector => "selector".into(),
+            Self::FixedOracle(n) => format!("fixed-{n}-oracle"),
+            Self::Expert => "expert".into(),
+        }
+    }
+
+    /// Whether the policy needs a selector checkpoint.
+    pub fn needs_checkpoint(&self) -> bool {
+        matches!(self, Self::Selector)
+    }
+}
+
+/// Where the subtask commands come from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PlannerChoice {
+    /// The checkpoint's planner generates each command from the observation.
+    Trained,
+    /// The task's own command list (ablations, and policies without a model).
+    Oracle,
+}
+
+/// One policy ready to run episodes: the baseline and, for learned ones, the models.
+#[derive(Debug)]
+pub struct Policy {
+    /// What decides.
+    pub baseline: Baseline,
+    /// Where commands come from.
+    pub planner: PlannerChoice,
+    /// The models of a learned policy.
+    pub models: Option<TrainedModels>,
+    /// Chunk length proposed by the executor (`H`).
+    pub horizon: usize,
+}
+
+impl Policy {
+    /// The policy's name in results: the baseline, with the planner where it is the oracle
+    /// for a learned policy.
+    pub fn name(&self) -> String {
+        match (&self.baseline, self.planner) {
+            (Baseline::Selector, PlannerChoice::Oracle) => "selector+oracle-planner".into(),
+            (baseline, _) => baseline.name(),
+        }
+    }
+}
+
+/// What the policy chose at one decision.
+enum Choice {
+    Stop,
+    Prefix(usize),
+}
+
+/// Runs one episode of `condition`'s case `case`, rollout `rollout`.
+pub fn run_episode(
+    sim: &mut Sim,
+    policy: &Policy,
+    key: &EpisodeKey,
+    config: &SuiteConfig,
+    keep_softmax: bool,
+) -> Result<EpisodeResult> {
+    let condition = key.condition;
+    let task = condition.task(key.case);
+    let seed = episode_seed(key);
+    sim.reset(&task.layout);
+    if condition.skips_first_subtask() {
+        warm_start(sim, &task, config)?;
+    }
+    let noise = if policy.baseline == Baseline::Expert { ExecutorNoise::NONE } else { config.executor };
+    let mut executor = ScriptedExecutor::new(noise, seed);
+    let mut randomizer = condition.randomizes().then(|| Randomizer::new(seed));
+    let confirmations = if policy.baseline == Baseline::Selector { config.stop.confirmations } else { 1 };
+    let budget = config.steps_per_subtask * task.subtasks.len();
+
+    let mut result = EpisodeResult::new(key.clone(), policy.name(), &task, seed);
+    let mut progress = Progress::default();
+    progress.update(&task.subtasks, &sim.world());
+    let mut steps = 0usize;
+    let mut sources: Vec<Tensor<2>> = Vec::new();
+    let mut history: Vec<String> = Vec::new();
+    'subtasks: for (k, subtask) in task.subtasks.iter().enumerate() {
+        let onset = steps;
+        let mut perturbed = false;
+        let observation = sim.observe()?;
+        let command = match (&policy.models, policy.planner) {
+            (Some(models), PlannerChoice::Trained) => {
+                let (command, source) = models.plan(&observation, &task.instruction, &history)?;
+                sources.push(source);
+                command
+            }
+            (Some(models), PlannerChoice::Oracle) => {
+                let command = subtask.command();
+                sources.push(models.anchor_source(&observation, &task.instruction, &history, &command)?);
+                command
+            }
+            (None, _) => subtask.command(),
+        };
+        let anchor = policy.models.as_ref().map(|m| m.anchor(&sources));
+        history.push(command.clone());
+        result.commands.push(command.clone());
+        let mut stops = 0;
+        loop {
+            if steps >= budget {
+                break 'subtasks;
+            }
+            let observation = sim.observe()?;
+            let world = sim.world();
+            let chunk = executor.propose(&command, &observation, &world, policy.horizon);
+            let started = Instant::now();
+            let (choice, softmax) = match (&policy.baseline, &policy.models, &anchor) {
+                (Baseline::Selector, Some(models), Some(anchor)) => {
+                    let scores = models.scores(&observation, &command, anchor.clone(), &chunk)?;
+                    let choice = match sparkvla_model::selector::decide(&scores, &vec![true; scores.len()]) {
+                        sparkvla_model::selector::Decision::Stop => Choice::Stop,
+                        sparkvla_model::selector::Decision::Prefix(n) => Choice::Prefix(n),
+                    };
+                    (choice, keep_softmax.then(|| softmax(&scores)))
+                }
+                (Baseline::Selector, _, _) => {
+                    return Err(EvalError::Invalid("the selector policy needs a checkpoint".into()));
+                }
+                (Baseline::FixedOracle(n), _, _) => (
+                    if subtask.done(&world) { Choice::Stop } else { Choice::Prefix((*n).min(chunk.len())) },
+                    None,
+                ),
+                (Baseline::Expert, _, _) => {
+                    (if subtask.done(&world) { Choice::Stop } else { Choice::Prefix(1) }, None)
+                }
+            };
+            result.decision_seconds += started.elapsed().as_secs_f64();
+            result.decisions.push(DecisionRecord {
+                step: steps,
+                subtask: k,
+                chosen: match choice {
+                    Choice::Stop => 0,
+                    Choice::Prefix(n) => n,
+                },
+                done: subtask.done(&world),
+                softmax,
+            });
+            let run = match choice {
+                Choice::Stop => {
+                    stops += 1;
+                    if stops >= confirmations {
+                        break;
+                    }
+                    config.stop.unconfirmed_actions.min(chunk.len())
+                }
+                Choice::Prefix(n) => {
+                    stops = 0;
+                    n
+                }
+            };
+            for action in &chunk[..run] {
+                sim.step(action);
+                steps += 1;
+                if let Some(randomizer) = randomizer.as_mut()
+                    && !perturbed
+                    && steps - onset == RANDOMIZATION_DELAY
+                {
+                    perturbed = true;
+                    if let Some(p) = randomizer.perturb(sim, subtask.related_object(), steps, k) {
+                        result.perturbations.push(p);
+                    }
+                }
+                progress.update(&task.subtasks, &sim.world());
+                if steps >= budget {
+                    break;
+                }
+            }
+        }
+        result.switches.push(steps);
+    }
+    let world = sim.world();
+    result.steps = steps;
+    result.reached = progress.reached;
+    result.success = progress.success(&task.subtasks, &world);
+    Ok(result)
+}
+
+/// Dynamic observation: the scripted expert does the first subtask before the clock starts.
+fn warm_start(sim: &mut Sim, task: &Task, config: &SuiteConfig) -> Result<()> {
+    let first = &task.subtasks[0];
+    for _ in 0..config.steps_per_subtask {
+        let world = sim.world();
+        if first.done(&world) {
+            return Ok(());
+        }
+        sim.step(&skill::act(first, &world));
+    }
+    Err(EvalError::Invalid(format!(
+        "dynamic observation: the scripted expert did not finish {first:?} of case {:?} in {} steps",
+        task.instruction, config.steps_per_subtask
+    )))
+}
+
+/// The seed of one episode: its case, condition and rollout.
+pub fn episode_seed(key: &EpisodeKey) -> u64 {
+    let mut rng = Rng::stream(key.case as u64, (key.condition as u64) << 20 | key.rollout as u64);
+    rng.next_u64()
+}
+
+fn softmax(scores: &[f32]) -> Vec<f32> {
+    let max = scores.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let exp: Vec<f32> = scores.iter().map(|s| (s - max).exp()).collect();
+    let total: f32 = exp.iter().sum();
+    exp.iter().map(|e| ((e / total) * 1000.0).round() / 1000.0).collect()
+}
+
+/// The cases of a run in a fixed order, and the share of them one shard runs.
+pub fn episode_keys(
+    conditions: &[Condition],
+    cases: usize,
+    rollouts: usize,
+    shard: (usize, usize),
+) -> Vec<EpisodeKey> {
+    let mut keys = Vec::with_capacity(conditions.len() * cases * rollouts);
+    for &condition in conditions {
+        for case in 0..cases {
+            for rollout in 0..rollouts {
+                keys.push(EpisodeKey { condition, case, rollout });
+            }
+        }
+    }
+    keys.into_iter().enumerate().filter(|(i, _)| i % shard.1 == shard.0).map(|(_, k)| k).collect()
+}

@@ -1,0 +1,135 @@
+//! The suite and closed-loop settings (`configs/eval.toml`), typed and checked up front.
+
+use crate::error::{EvalError, Result};
+use crate::executor::ExecutorNoise;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// Everything `collect` and `eval sim` take from the configuration file.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SuiteConfig {
+    /// Control steps allowed per subtask; the episode bound is this × the subtask count
+    /// (RoboCerebra: 150).
+    pub steps_per_subtask: usize,
+    /// Frames recorded after a demonstration's last subtask, as recordings have.
+    pub settle_frames: usize,
+    /// The scripted executor's noise in closed-loop evaluation and rollouts.
+    pub executor: ExecutorNoise,
+    /// The STOP confirmation of the learned policies.
+    pub stop: StopConfig,
+    /// How rollouts (the `--kind rollout` pool) decide when to move on.
+    pub rollout: RolloutConfig,
+    /// Per condition: episodes whose decisions keep the selector's full softmax for the
+    /// timeline plots (the first cases of each condition).
+    pub timeline_cases: usize,
+}
+
+/// The confirmation window of a STOP (supplement, "Closed-Loop Inference Details").
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StopConfig {
+    /// Consecutive STOP decisions that end a subtask (1 = the first STOP ends it).
+    pub confirmations: usize,
+    /// While a STOP is unconfirmed, this many actions of the chunk proposed at that
+    /// decision run before the selector decides again on a fresh observation.
+    pub unconfirmed_actions: usize,
+}
+
+/// The oracle-with-mistakes that ends subtasks in recorded rollouts.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RolloutConfig {
+    /// Fixed prefix lengths; each rollout draws one.
+    pub prefixes: Vec<usize>,
+    /// Probability of moving on at a decision where the subtask is done (below 1: late
+    /// stops).
+    pub stop_when_done: f64,
+    /// Probability of moving on at a decision where it is not (early stops, failures).
+    pub stop_when_not_done: f64,
+}
+
+impl Default for SuiteConfig {
+    fn default() -> Self {
+        Self {
+            steps_per_subtask: 150,
+            settle_frames: 5,
+            executor: ExecutorNoise { perception: 0.003, bias: 0.06, walk: 0.02 },
+            stop: StopConfig { confirmations: 2, unconfirmed_actions: 4 },
+            rollout: RolloutConfig {
+                prefixes: vec![10, 25, 50],
+                stop_when_done: 0.7,
+                stop_when_not_done: 0.02,
+            },
+            timeline_cases: 2,
+        }
+    }
+}
+
+impl SuiteConfig {
+    /// Reads and checks a configuration file.
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| EvalError::io(path, e))?;
+        let config: Self = toml::from_str(&text)
+            .map_err(|e| EvalError::Format { path: path.to_owned(), reason: e.to_string() })?;
+        config.validate().map_err(|reason| EvalError::Format { path: path.to_owned(), reason })?;
+        Ok(config)
+    }
+
+    /// Checks every value; the error names the key.
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        let positive = [
+            ("steps_per_subtask", self.steps_per_subtask),
+            ("stop.confirmations", self.stop.confirmations),
+            ("stop.unconfirmed_actions", self.stop.unconfirmed_actions),
+        ];
+        for (key, value) in positive {
+            if value == 0 {
+                return Err(format!("`{key}` must be at least 1"));
+            }
+        }
+        let noise = self.executor;
+        for (key, value) in [
+            ("executor.perception", noise.perception),
+            ("executor.bias", noise.bias),
+            ("executor.walk", noise.walk),
+        ] {
+            if !(value.is_finite() && value >= 0.0) {
+                return Err(format!("`{key}` must be a non-negative number, not {value}"));
+            }
+        }
+        if self.rollout.prefixes.is_empty() || self.rollout.prefixes.contains(&0) {
+            return Err("`rollout.prefixes` needs at least one length, each at least 1".into());
+        }
+        for (key, p) in [
+            ("rollout.stop_when_done", self.rollout.stop_when_done),
+            ("rollout.stop_when_not_done", self.rollout.stop_when_not_done),
+        ] {
+            if !(0.0..=1.0).contains(&p) {
+                return Err(format!("`{key}` is a probability, not {p}"));
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_shipped_config_is_the_default() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/eval.toml");
+        assert_eq!(SuiteConfig::load(&path).unwrap(), SuiteConfig::default());
+    }
+
+    #[test]
+    fn bad_values_name_their_key() {
+        let mut config = SuiteConfig::default();
+        config.stop.confirmations = 0;
+        assert!(config.validate().unwrap_err().contains("stop.confirmations"));
+        let mut config = SuiteConfig::default();
+        config.rollout.stop_when_done = 1.5;
+        assert!(config.validate().unwrap_err().contains("rollout.stop_when_done"));
+    }
+}

@@ -1,0 +1,274 @@
+//! `results.jsonl`: one JSON line per finished episode, appended as episodes finish, so an
+//! interrupted evaluation resumes without redoing them and shards merge by concatenation.
+
+use crate::condition::{Condition, Perturbation};
+use crate::error::{EvalError, Result};
+use crate::task::{Family, Task};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::fs::{File, OpenOptions};
+use std::io::{BufRead, BufReader, Write};
+use std::path::{Path, PathBuf};
+
+/// The results file of an evaluation directory.
+pub const RESULTS: &str = "results.jsonl";
+
+/// Which episode: a condition's case and rollout.
+#[derive(Clone, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+pub struct EpisodeKey {
+    /// The condition.
+    pub condition: Condition,
+    /// Case index (the held-out task).
+    pub case: usize,
+    /// Rollout of the case (the executor's and the perturbations' draws).
+    pub rollout: usize,
+}
+
+/// One decision of the closed loop.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DecisionRecord {
+    /// Control step at the decision.
+    pub step: usize,
+    /// Subtask in progress.
+    pub subtask: usize,
+    /// 0 = STOP, else the prefix length.
+    pub chosen: usize,
+    /// Whether the subtask's goal predicate held at the decision (the stop ground truth).
+    pub done: bool,
+    /// The selector's softmax over `[STOP, 1..H]`, for the timeline episodes.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub softmax: Option<Vec<f32>>,
+}
+
+/// One finished episode.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeResult {
+    /// Which episode.
+    #[serde(flatten)]
+    pub key: EpisodeKey,
+    /// The policy that ran it.
+    pub policy: String,
+    /// Task family.
+    pub family: Family,
+    /// The user instruction.
+    pub instruction: String,
+    /// Subtasks of the task.
+    pub subtasks: usize,
+    /// Goal predicates reached in order.
+    pub reached: usize,
+    /// All goals in order, and the placements still holding at the end.
+    pub success: bool,
+    /// Control steps used.
+    pub steps: usize,
+    /// The episode's seed.
+    pub seed: u64,
+    /// Commands the planner gave, in order.
+    pub commands: Vec<String>,
+    /// Step at which each committed subtask ended.
+    pub switches: Vec<usize>,
+    /// Every decision.
+    pub decisions: Vec<DecisionRecord>,
+    /// Time spent deciding (selector forward passes), seconds.
+    pub decision_seconds: f64,
+    /// Objects moved by dynamic randomization.
+    pub perturbations: Vec<Perturbation>,
+    /// Why the episode ended in an error, if it did (counted as a failure).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
+}
+
+impl EpisodeResult {
+    /// An empty result for `task`.
+    pub fn new(key: EpisodeKey, policy: String, task: &Task, seed: u64) -> Self {
+        Self {
+            key,
+            policy,
+            family: task.family,
+            instruction: task.instruction.clone(),
+            subtasks: task.subtasks.len(),
+            reached: 0,
+            success: false,
+            steps: 0,
+            seed,
+            commands: Vec::new(),
+            switches: Vec::new(),
+            decisions: Vec::new(),
+            decision_seconds: 0.0,
+            perturbations: Vec::new(),
+            error: None,
+        }
+    }
+
+    /// The record of an episode that failed with `error`.
+    pub fn failed(key: EpisodeKey, policy: String, error: String) -> Self {
+        let task = key.condition.task(key.case);
+        let mut result = Self::new(key, policy, &task, 0);
+        result.error = Some(error);
+        result
+    }
+}
+
+/// Reads the results in `path`. A last line cut off by an interruption (no newline, not
+/// JSON) is dropped and the file truncated to the complete lines; any other bad line is an
+/// error naming it.
+pub fn read(path: &Path) -> Result<Vec<EpisodeResult>> {
+    let file = match File::open(path) {
+        Ok(file) => file,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(EvalError::io(path, e)),
+    };
+    let mut results = Vec::new();
+    let mut good_bytes = 0u64;
+    let mut reader = BufReader::new(file);
+    let mut line = String::new();
+    let mut number = 0;
+    loop {
+        line.clear();
+        let read = reader.read_line(&mut line).map_err(|e| EvalError::io(path, e))?;
+        if read == 0 {
+            break;
+        }
+        number += 1;
+        let complete = line.ends_with('\n');
+        match serde_json::from_str::<EpisodeResult>(line.trim_end()) {
+            Ok(result) if complete => {
+                results.push(result);
+                good_bytes += read as u64;
+            }
+            Ok(_) | Err(_) if !complete => {
+                // Interrupted mid-write: keep what was whole.
+                let file = OpenOptions::new().write(true).open(path).map_err(|e| EvalError::io(path, e))?;
+                file.set_len(good_bytes).map_err(|e| EvalError::io(path, e))?;
+                break;
+            }
+            Err(e) => {
+                return Err(EvalError::Format {
+                    path: path.to_owned(),
+                    reason: format!("line {number}: {e}"),
+                });
+            }
+            Ok(_) => unreachable!("complete lines are handled above"),
+        }
+    }
+    Ok(results)
+}
+
+/// Appends results to a file, one flushed line each.
+#[derive(Debug)]
+pub struct ResultsWriter {
+    path: PathBuf,
+    file: File,
+}
+
+impl ResultsWriter {
+    /// Opens `path` for appending, creating it.
+    pub fn append(path: &Path) -> Result<Self> {
+        let file =
+            OpenOptions::new().create(true).append(true).open(path).map_err(|e| EvalError::io(path, e))?;
+        Ok(Self { path: path.to_owned(), file })
+    }
+
+    /// Writes one result.
+    pub fn write(&mut self, result: &EpisodeResult) -> Result<()> {
+        let mut line = serde_json::to_string(result).expect("results serialise");
+        line.push('\n');
+        self.file.write_all(line.as_bytes()).map_err(|e| EvalError::io(&self.path, e))?;
+        self.file.flush().map_err(|e| EvalError::io(&self.path, e))
+    }
+}
+
+/// Merges shard directories' results into `out/results.jsonl`: one result per policy and
+/// episode (a repeated one must be identical apart from timing). Returns the count.
+pub fn merge(inputs: &[PathBuf], out: &Path) -> Result<Vec<EpisodeResult>> {
+    let mut merged: BTreeMap<(String, EpisodeKey), (PathBuf, EpisodeResult)> = BTreeMap::new();
+    for dir in inputs {
+        let path = dir.join(RESULTS);
+        if !path.exists() {
+            return Err(EvalError::io(
+                &path,
+                std::io::Error::new(std::io::ErrorKind::NotFound, "no results"),
+            ));
+        }
+        for result in read(&path)? {
+            let key = (result.policy.clone(), result.key.clone());
+            if let Some((first, earlier)) = merged.get(&key) {
+                let mut a = earlier.clone();
+                let mut b = result.clone();
+                a.decision_seconds = 0.0;
+                b.decision_seconds = 0.0;
+                if a != b {
+                    return Err(EvalError::Invalid(format!(
+                        "{} and {} disagree on {} {} case {} rollout {}",
+                        first.display(),
+                        path.display(),
+                        result.policy,
+                        result.key.condition.name(),
+                        result.key.case,
+                        result.key.rollout
+                    )));
+                }
+                continue;
+            }
+            merged.insert(key, (path.clone(), result));
+        }
+    }
+    std::fs::create_dir_all(out).map_err(|e| EvalError::io(out, e))?;
+    let path = out.join(RESULTS);
+    let temporary = out.join(format!("{RESULTS}.partial"));
+    {
+        let mut writer = ResultsWriter::append(&temporary)?;
+        for (_, result) in merged.values() {
+            writer.write(result)?;
+        }
+    }
+    std::fs::rename(&temporary, &path).map_err(|e| EvalError::io(&path, e))?;
+    Ok(merged.into_values().map(|(_, r)| r).collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn result(case: usize) -> EpisodeResult {
+        let key = EpisodeKey { condition: Condition::Ideal, case, rollout: 0 };
+        EpisodeResult::new(key, "selector".into(), &Condition::Ideal.task(case), 1)
+    }
+
+    #[test]
+    fn a_line_cut_by_an_interruption_is_dropped_and_the_rest_kept() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join(RESULTS);
+        let mut writer = ResultsWriter::append(&path).unwrap();
+        writer.write(&result(0)).unwrap();
+        writer.write(&result(1)).unwrap();
+        drop(writer);
+        let whole = std::fs::read(&path).unwrap();
+        let mut text = whole.clone();
+        text.extend_from_slice(br#"{"condition":"ideal","case":2"#);
+        std::fs::write(&path, &text).unwrap();
+        let read_back = read(&path).unwrap();
+        assert_eq!(read_back, vec![result(0), result(1)]);
+        assert_eq!(std::fs::read(&path).unwrap(), whole, "the cut line is removed before appending");
+        std::fs::write(&path, b"not json\n").unwrap();
+        assert!(read(&path).unwrap_err().to_string().contains("line 1"));
+    }
+
+    #[test]
+    fn shards_merge_and_conflicting_duplicates_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+        for (d, cases) in [(&a, vec![0, 2]), (&b, vec![1, 2])] {
+            std::fs::create_dir_all(d).unwrap();
+            let mut writer = ResultsWriter::append(&d.join(RESULTS)).unwrap();
+            for case in cases {
+                writer.write(&result(case)).unwrap();
+            }
+        }
+        let merged = merge(&[a.clone(), b.clone()], &dir.path().join("all")).unwrap();
+        assert_eq!(merged.iter().map(|r| r.key.case).collect::<Vec<_>>(), vec![0, 1, 2]);
+        let mut changed = result(2);
+        changed.success = true;
+        ResultsWriter::append(&b.join(RESULTS)).unwrap().write(&changed).unwrap();
+        assert!(merge(&[a, b], &dir.path().join("all")).unwrap_err().to_string().contains("disagree"));
+    }
+}

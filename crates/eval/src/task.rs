@@ -1,0 +1,428 @@
+//! Tasks of the suite: ordered subtasks with natural-language commands and goal predicates
+//! checked from the simulator state, in four families like the paper's physical tasks, and
+//! the cases (seeded layouts) each split draws them from.
+
+use crate::rng::Rng;
+use crate::scene::{self, COMPARTMENTS, DRAWERS, OBJECTS};
+use crate::sim::{Grip, Layout, World};
+use serde::{Deserialize, Serialize};
+use std::fmt;
+
+/// Where an object is put.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Place {
+    /// A compartment of the tray.
+    Compartment(usize),
+    /// An open drawer.
+    Drawer(usize),
+}
+
+/// One step of a task.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Subtask {
+    /// Pick `object` up and put it in `place`.
+    Put {
+        /// Index into [`OBJECTS`].
+        object: usize,
+        /// Destination.
+        place: Place,
+    },
+    /// Pull drawer `d` open.
+    Open(usize),
+    /// Push drawer `d` closed.
+    Close(usize),
+}
+
+/// A drawer counts as open beyond this share of its travel.
+pub const OPEN_SHARE: f64 = 0.8;
+/// A drawer counts as closed below this opening.
+pub const CLOSED_BELOW: f64 = 0.01;
+
+impl Subtask {
+    /// The command the planner should produce for this subtask.
+    pub fn command(&self) -> String {
+        match *self {
+            Self::Put { object, place: Place::Compartment(c) } => {
+                format!("put the {} in the {} compartment", OBJECTS[object].name, COMPARTMENTS[c])
+            }
+            Self::Put { object, place: Place::Drawer(d) } => {
+                format!("put the {} in the {} drawer", OBJECTS[object].name, DRAWERS[d])
+            }
+            Self::Open(d) => format!("open the {} drawer", DRAWERS[d]),
+            Self::Close(d) => format!("close the {} drawer", DRAWERS[d]),
+        }
+    }
+
+    /// Every subtask the suite knows.
+    pub fn all() -> Vec<Self> {
+        let mut all = Vec::new();
+        for object in 0..OBJECTS.len() {
+            all.extend((0..COMPARTMENTS.len()).map(|c| Self::Put { object, place: Place::Compartment(c) }));
+            all.extend((0..DRAWERS.len()).map(|d| Self::Put { object, place: Place::Drawer(d) }));
+        }
+        all.extend((0..DRAWERS.len()).map(Self::Open));
+        all.extend((0..DRAWERS.len()).map(Self::Close));
+        all
+    }
+
+    /// The subtask a command names, if it is one of the suite's (surrounding spaces and
+    /// letter case do not matter).
+    pub fn parse(command: &str) -> Option<Self> {
+        let wanted = command.trim().to_lowercase();
+        Self::all().into_iter().find(|s| s.command() == wanted)
+    }
+
+    /// The movable object the subtask is about (RoboCerebra's "related object").
+    pub fn related_object(&self) -> Option<usize> {
+        match *self {
+            Self::Put { object, .. } => Some(object),
+            Self::Open(_) | Self::Close(_) => None,
+        }
+    }
+
+    /// The goal predicate on the simulator state.
+    pub fn done(&self, world: &World) -> bool {
+        match *self {
+            Self::Put { object, place } => {
+                world.held != Some(Grip::Object(object)) && is_in(world, object, place)
+            }
+            Self::Open(d) => {
+                world.held != Some(Grip::Handle(d)) && world.drawers[d] > OPEN_SHARE * scene::DRAWER_TRAVEL
+            }
+            Self::Close(d) => world.held != Some(Grip::Handle(d)) && world.drawers[d] < CLOSED_BELOW,
+        }
+    }
+}
+
+impl fmt::Display for Subtask {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.command())
+    }
+}
+
+/// Whether `object` rests inside `place`.
+pub fn is_in(world: &World, object: usize, place: Place) -> bool {
+    let p = world.objects[object];
+    match place {
+        Place::Compartment(c) => {
+            let [hx, hy] = scene::COMPARTMENT_HALF;
+            (p[0] - scene::COMPARTMENT_X[c]).abs() < hx && (p[1] - scene::TRAY_Y).abs() < hy && p[2] < 0.05
+        }
+        Place::Drawer(d) => {
+            let centre = scene::drawer_centre(d, world.drawers[d]);
+            let [hx, hy] = scene::DRAWER_HALF;
+            (p[0] - centre[0]).abs() < hx && (p[1] - centre[1]).abs() < hy && p[2] < 0.06
+        }
+    }
+}
+
+/// Whether `object` is inside a drawer that is closed far enough to hide it from view.
+pub fn is_hidden(world: &World, object: usize) -> bool {
+    (0..DRAWERS.len())
+        .any(|d| world.drawers[d] < 0.5 * scene::DRAWER_TRAVEL && is_in(world, object, Place::Drawer(d)))
+}
+
+/// The task families.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Family {
+    /// Put two or three objects into named compartments.
+    Arrange,
+    /// Open a drawer, store an object in it, close it.
+    Restock,
+    /// The object is in one of the closed drawers: search the left one first, then fetch it
+    /// into a compartment (memory-exploration).
+    FindAndFetch,
+    /// Store an object from a compartment in the open drawer, close and reopen the drawer,
+    /// and bring the object back to the compartment it came from (memory-execution).
+    Recall,
+}
+
+impl Family {
+    /// All families.
+    pub const ALL: [Family; 4] = [Self::Arrange, Self::Restock, Self::FindAndFetch, Self::Recall];
+
+    /// The family's name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Arrange => "arrange",
+            Self::Restock => "restock",
+            Self::FindAndFetch => "find-and-fetch",
+            Self::Recall => "recall",
+        }
+    }
+}
+
+/// One task instance: its instruction, subtasks in order and initial layout.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Task {
+    /// The family.
+    pub family: Family,
+    /// What the user asks for.
+    pub instruction: String,
+    /// Subtasks in the order they must be done.
+    pub subtasks: Vec<Subtask>,
+    /// The initial arrangement.
+    pub layout: Layout,
+}
+
+/// A case split: disjoint seed ranges, so held-out cases never appear in collection.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Split {
+    /// For demonstrations and rollouts.
+    Train,
+    /// For validation labels.
+    Val,
+    /// Held-out evaluation cases.
+    Test,
+}
+
+impl Split {
+    /// Parses `train`, `val` or `test`.
+    pub fn parse(text: &str) -> Option<Self> {
+        match text {
+            "train" => Some(Self::Train),
+            "val" => Some(Self::Val),
+            "test" => Some(Self::Test),
+            _ => None,
+        }
+    }
+
+    /// The seed of case `index` of family `family`.
+    pub fn seed(self, family: Family, index: usize) -> u64 {
+        let base: u64 = match self {
+            Self::Train => 0,
+            Self::Val => 1 << 40,
+            Self::Test => 2 << 40,
+        };
+        base + ((family as u64) << 32) + index as u64
+    }
+}
+
+/// Free spots on the table (`x`, `y`) where loose objects start, away from the tray, the
+/// cabinet and an open drawer's sweep.
+const SPOTS: [[f64; 2]; 8] = [
+    [-0.31, 0.04],
+    [-0.19, 0.04],
+    [-0.07, 0.04],
+    [-0.31, 0.17],
+    [-0.19, 0.17],
+    [-0.07, 0.17],
+    [0.12, -0.2],
+    [0.26, -0.2],
+];
+
+impl Task {
+    /// The task of `family` drawn from `seed`.
+    pub fn generate(family: Family, seed: u64) -> Self {
+        let mut rng = Rng::new(seed);
+        let spots = rng.permutation(SPOTS.len());
+        let mut objects: [[f64; 3]; OBJECTS.len()] = std::array::from_fn(|i| {
+            let [x, y] = SPOTS[spots[i]];
+            [x + rng.uniform(-0.015, 0.015), y + rng.uniform(-0.015, 0.015), scene::OBJECT_HALF]
+        });
+        let mut drawers = [0.0; DRAWERS.len()];
+        let order = rng.permutation(OBJECTS.len());
+        let compartments = rng.permutation(COMPARTMENTS.len());
+        let (instruction, subtasks) = match family {
+            Family::Arrange => {
+                let count = 2 + rng.index(2);
+                let subtasks: Vec<Subtask> = (0..count)
+                    .map(|k| Subtask::Put { object: order[k], place: Place::Compartment(compartments[k]) })
+                    .collect();
+                let parts: Vec<String> = subtasks
+                    .iter()
+                    .map(|s| match s {
+                        Subtask::Put { object, place: Place::Compartment(c) } => {
+                            format!("the {} in the {} compartment", OBJECTS[*object].name, COMPARTMENTS[*c])
+                        }
+                        _ => unreachable!("arrange puts objects into compartments"),
+                    })
+                    .collect();
+                (format!("sort the tray: put {}", parts.join(" and ")), subtasks)
+            }
+            Family::Restock => {
+                let (object, d) = (order[0], rng.index(DRAWERS.len()));
+                let subtasks = vec![
+                    Subtask::Open(d),
+                    Subtask::Put { object, place: Place::Drawer(d) },
+                    Subtask::Close(d),
+                ];
+                (format!("store the {} in the {} drawer", OBJECTS[object].name, DRAWERS[d]), subtasks)
+            }
+            Family::FindAndFetch => {
+                let (object, c) = (order[0], compartments[0]);
+                let inside = rng.index(DRAWERS.len());
+                let [x, y, z] = scene::drawer_centre(inside, 0.0);
+                objects[object] = [x + rng.uniform(-0.01, 0.01), y + rng.uniform(-0.01, 0.01), z];
+                let mut subtasks = Vec::new();
+                for d in 0..=inside {
+                    subtasks.push(Subtask::Open(d));
+                    if d == inside {
+                        subtasks.push(Subtask::Put { object, place: Place::Compartment(c) });
+                    }
+                    subtasks.push(Subtask::Close(d));
+                }
+                (
+                    format!(
+                        "find the {} in the drawers and put it in the {} compartment",
+                        OBJECTS[object].name, COMPARTMENTS[c]
+                    ),
+                    subtasks,
+                )
+            }
+            Family::Recall => {
+                let (object, c, d) = (order[0], compartments[0], rng.index(DRAWERS.len()));
+                objects[object] = scene::compartment_centre(c);
+                drawers[d] = scene::DRAWER_TRAVEL;
+                let subtasks = vec![
+                    Subtask::Put { object, place: Place::Drawer(d) },
+                    Subtask::Close(d),
+                    Subtask::Open(d),
+                    Subtask::Put { object, place: Place::Compartment(c) },
+                ];
+                (
+                    format!(
+                        "put the {} away in the {} drawer, close it, then open it again and return the {} to where it was",
+                        OBJECTS[object].name, DRAWERS[d], OBJECTS[object].name
+                    ),
+                    subtasks,
+                )
+            }
+        };
+        Self { family, instruction, subtasks, layout: Layout { objects, drawers } }
+    }
+
+    /// The subtask commands in order.
+    pub fn commands(&self) -> Vec<String> {
+        self.subtasks.iter().map(Subtask::command).collect()
+    }
+}
+
+/// Follows a task's goal predicates in order (RoboCerebra's success rule): predicate `k`
+/// only counts once predicates `0..k` have held.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct Progress {
+    /// Predicates satisfied in order so far.
+    pub reached: usize,
+}
+
+impl Progress {
+    /// Advances over every next predicate that holds in `world`.
+    pub fn update(&mut self, subtasks: &[Subtask], world: &World) {
+        while self.reached < subtasks.len() && subtasks[self.reached].done(world) {
+            self.reached += 1;
+        }
+    }
+
+    /// Every predicate held in order and every placement still holds at the end: an
+    /// object taken back out of its compartment afterwards undoes the success.
+    pub fn success(&self, subtasks: &[Subtask], world: &World) -> bool {
+        self.reached == subtasks.len()
+            && subtasks.iter().enumerate().all(|(k, s)| match s {
+                // A placement later overridden by another subtask on the same object (a
+                // recalled object leaves the drawer) is not required at the end.
+                Subtask::Put { object, .. } => {
+                    subtasks[k + 1..].iter().any(|later| later.related_object() == Some(*object))
+                        || s.done(world)
+                }
+                Subtask::Open(_) | Subtask::Close(_) => true,
+            })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn world(objects: [[f64; 3]; 4], drawers: [f64; 2], held: Option<Grip>) -> World {
+        World { hand: scene::HOME, closed: held.is_some(), held, objects, drawers }
+    }
+
+    const AWAY: [f64; 3] = [0.3, 0.3, 0.02];
+
+    #[test]
+    fn placement_predicates_need_the_object_inside_and_released() {
+        let put = Subtask::Put { object: 0, place: Place::Compartment(1) };
+        let inside = world([scene::compartment_centre(1), AWAY, AWAY, AWAY], [0.0; 2], None);
+        assert!(put.done(&inside));
+        let held = World { held: Some(Grip::Object(0)), ..inside.clone() };
+        assert!(!put.done(&held), "still in the gripper");
+        let next_door = world([scene::compartment_centre(2), AWAY, AWAY, AWAY], [0.0; 2], None);
+        assert!(!put.done(&next_door), "wrong compartment");
+        let lifted =
+            world([[scene::COMPARTMENT_X[1], scene::TRAY_Y, 0.12], AWAY, AWAY, AWAY], [0.0; 2], None);
+        assert!(!put.done(&lifted), "above the tray is not in it");
+        let in_drawer = Subtask::Put { object: 0, place: Place::Drawer(0) };
+        let open = world(
+            [scene::drawer_centre(0, scene::DRAWER_TRAVEL), AWAY, AWAY, AWAY],
+            [scene::DRAWER_TRAVEL, 0.0],
+            None,
+        );
+        assert!(in_drawer.done(&open));
+        assert!(!Subtask::Put { object: 0, place: Place::Drawer(1) }.done(&open));
+    }
+
+    #[test]
+    fn drawer_predicates_follow_the_opening_and_the_grip() {
+        let open = world([AWAY; 4], [0.13, 0.0], None);
+        assert!(Subtask::Open(0).done(&open));
+        assert!(!Subtask::Open(1).done(&open));
+        assert!(Subtask::Close(1).done(&open));
+        assert!(!Subtask::Close(0).done(&open));
+        let half = world([AWAY; 4], [0.07, 0.0], None);
+        assert!(!Subtask::Open(0).done(&half));
+        let holding = world([AWAY; 4], [0.13, 0.0], Some(Grip::Handle(0)));
+        assert!(!Subtask::Open(0).done(&holding), "the handle is still held");
+    }
+
+    #[test]
+    fn hidden_objects_are_those_in_closed_drawers() {
+        let inside = scene::drawer_centre(1, 0.0);
+        assert!(is_hidden(&world([inside, AWAY, AWAY, AWAY], [0.0; 2], None), 0));
+        let out = scene::drawer_centre(1, scene::DRAWER_TRAVEL);
+        assert!(!is_hidden(&world([out, AWAY, AWAY, AWAY], [0.0, scene::DRAWER_TRAVEL], None), 0));
+    }
+
+    #[test]
+    fn commands_parse_back_to_their_subtasks() {
+        for subtask in Subtask::all() {
+            assert_eq!(Subtask::parse(&format!("  {}  ", subtask.command().to_uppercase())), Some(subtask));
+        }
+        assert_eq!(Subtask::parse("open the middle drawer"), None);
+    }
+
+    #[test]
+    fn progress_counts_predicates_in_order_and_undoing_a_placement_fails() {
+        let subtasks = [
+            Subtask::Put { object: 0, place: Place::Compartment(0) },
+            Subtask::Put { object: 1, place: Place::Compartment(2) },
+        ];
+        let mut progress = Progress::default();
+        // The second goal alone does not count before the first.
+        let second_only = world([AWAY, scene::compartment_centre(2), AWAY, AWAY], [0.0; 2], None);
+        progress.update(&subtasks, &second_only);
+        assert_eq!(progress.reached, 0);
+        let both =
+            world([scene::compartment_centre(0), scene::compartment_centre(2), AWAY, AWAY], [0.0; 2], None);
+        progress.update(&subtasks, &both);
+        assert_eq!(progress.reached, 2);
+        assert!(progress.success(&subtasks, &both));
+        assert!(!progress.success(&subtasks, &second_only), "the first object was taken out again");
+    }
+
+    #[test]
+    fn splits_draw_disjoint_cases_and_tasks_are_reproducible() {
+        for family in Family::ALL {
+            assert_ne!(Split::Train.seed(family, 0), Split::Test.seed(family, 0));
+            let a = Task::generate(family, Split::Test.seed(family, 3));
+            assert_eq!(a, Task::generate(family, Split::Test.seed(family, 3)));
+            assert!(!a.subtasks.is_empty());
+        }
+        let find = Task::generate(Family::FindAndFetch, 11);
+        let object = find.subtasks.iter().find_map(Subtask::related_object).unwrap();
+        let start = world(find.layout.objects, find.layout.drawers, None);
+        assert!(is_hidden(&start, object), "the object to find starts in a closed drawer");
+    }
+}

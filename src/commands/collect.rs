@@ -1,0 +1,90 @@
+//! `sparkvla collect`: record demonstrations or rollouts of the MuJoCo suite.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, bail};
+use clap::{Args, ValueEnum};
+use sparkvla_data::RecordKind;
+use sparkvla_eval::collect::{CollectOptions, collect};
+use sparkvla_eval::config::SuiteConfig;
+use sparkvla_eval::task::Split;
+
+use crate::progress;
+
+/// `sparkvla collect`.
+#[derive(Debug, Args)]
+pub struct CollectArgs {
+    /// The suite (only `robocerebra-mini`).
+    #[arg(long, default_value = "robocerebra-mini")]
+    suite: String,
+    /// Case split: `train`, `val` or `test` (held out for `eval sim`).
+    #[arg(long, default_value = "train")]
+    split: String,
+    /// Episodes to write.
+    #[arg(long)]
+    episodes: usize,
+    /// `demo`: the scripted expert; `rollout`: the noisy executor with late and early stops.
+    #[arg(long, value_enum, default_value_t = Kind::Demo)]
+    kind: Kind,
+    /// Output dataset directory (must not exist or be empty).
+    #[arg(long)]
+    out: PathBuf,
+    /// Camera image side (the preset's `model.vision.image_size`).
+    #[arg(long, default_value_t = 64)]
+    image_size: u32,
+    /// Suite settings.
+    #[arg(long, default_value = "configs/eval.toml")]
+    config: PathBuf,
+    /// Parallel episodes (default: all cores).
+    #[arg(long)]
+    workers: Option<usize>,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum Kind {
+    Demo,
+    Rollout,
+}
+
+/// Runs `sparkvla collect`.
+pub fn run(args: CollectArgs) -> anyhow::Result<()> {
+    check_suite(&args.suite)?;
+    let Some(split) = Split::parse(&args.split) else {
+        bail!("unknown split {:?} (expected train, val or test)", args.split);
+    };
+    let suite = SuiteConfig::load(&args.config)?;
+    let options = CollectOptions {
+        split,
+        kind: match args.kind {
+            Kind::Demo => RecordKind::Demo,
+            Kind::Rollout => RecordKind::Rollout,
+        },
+        episodes: args.episodes,
+        image_size: args.image_size,
+        workers: args.workers.unwrap_or_else(crate::commands::cores),
+        suite,
+    };
+    let bar = progress::bar(args.episodes as u64, "collecting", "episodes");
+    let summary = collect(&args.out, &options, &|| bar.inc(1))
+        .with_context(|| format!("collecting into {}", args.out.display()))?;
+    bar.finish_and_clear();
+    println!(
+        "collected {} {} episodes ({} frames, {}/{} subtasks completed; {} cases tried) into {}",
+        summary.episodes,
+        options.kind,
+        summary.frames,
+        summary.segments_done,
+        summary.segments,
+        summary.attempted,
+        summary.root.display()
+    );
+    Ok(())
+}
+
+/// Refuses suites other than robocerebra-mini.
+pub fn check_suite(suite: &str) -> anyhow::Result<()> {
+    if suite != "robocerebra-mini" {
+        bail!("unknown suite {suite:?} (expected robocerebra-mini)");
+    }
+    Ok(())
+}
