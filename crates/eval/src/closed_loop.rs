@@ -157,10 +157,12 @@ pub fn run_episode(
             let observation = sim.observe()?;
             let world = sim.world();
             let chunk = executor.propose(&command, &observation, &world, policy.horizon);
-            let started = Instant::now();
             let (choice, softmax) = match (&policy.baseline, &policy.models, &anchor) {
                 (Baseline::Selector, Some(models), Some(anchor)) => {
+                    // Only learned decisions are timed: a rule's cost is not a throughput.
+                    let started = Instant::now();
                     let scores = models.scores(&observation, &command, anchor.clone(), &chunk)?;
+                    result.decision_seconds += started.elapsed().as_secs_f64();
                     let choice = match sparkvla_model::selector::decide(&scores, &vec![true; scores.len()]) {
                         sparkvla_model::selector::Decision::Stop => Choice::Stop,
                         sparkvla_model::selector::Decision::Prefix(n) => Choice::Prefix(n),
@@ -178,7 +180,6 @@ pub fn run_episode(
                     (if subtask.done(&world) { Choice::Stop } else { Choice::Prefix(1) }, None)
                 }
             };
-            result.decision_seconds += started.elapsed().as_secs_f64();
             result.decisions.push(DecisionRecord {
                 step: steps,
                 subtask: k,

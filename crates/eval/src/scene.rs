@@ -29,7 +29,7 @@ pub const OBJECTS: [ObjectKind; 4] = [
 ];
 
 /// Half the size of every object (cube half-side, cylinder radius and half-height).
-pub const OBJECT_HALF: f64 = 0.02;
+pub const OBJECT_HALF: f64 = 0.025;
 
 /// The tray's compartments, left to right as the agent view sees them.
 pub const COMPARTMENTS: [&str; 3] = ["left", "middle", "right"];
@@ -136,7 +136,7 @@ pub fn mjcf(image_size: u32) -> String {
     <light directional="true" pos="0 -0.3 1.5" dir="0 0.3 -1" castshadow="false" diffuse="0.5 0.5 0.5"/>
     <geom name="floor" type="plane" pos="0 0 -0.8" size="2 2 0.1" rgba="0.3 0.3 0.32 1"/>
     <geom name="table" type="box" pos="0 0 -0.025" size="0.45 0.35 0.025" rgba="0.82 0.8 0.76 1"/>
-    <camera name="{AGENT_VIEW}" pos="0 -0.55 0.5" xyaxes="1 0 0 0 0.659 0.752" fovy="62"/>"#
+    <camera name="{AGENT_VIEW}" pos="0 -0.62 0.72" xyaxes="1 0 0 0 0.759 0.651" fovy="50"/>"#
     );
     tray(w);
     cabinet(w);

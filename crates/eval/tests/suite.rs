@@ -1,0 +1,162 @@
+//! The suite in the simulator: the scripted expert solves held-out cases, each condition
+//! perturbs as specified, grasps and drawers behave, and collection writes datasets whose
+//! segment boundaries are the goal predicates.
+
+use sparkvla_eval::closed_loop::{Baseline, PlannerChoice, Policy, run_episode};
+use sparkvla_eval::collect::{CollectOptions, collect};
+use sparkvla_eval::condition::{Condition, RANDOMIZATION_DELAY, RANDOMIZATION_SHIFT};
+use sparkvla_eval::config::SuiteConfig;
+use sparkvla_eval::results::EpisodeKey;
+use sparkvla_eval::scene;
+use sparkvla_eval::sim::{Grip, Sim};
+use sparkvla_eval::skill;
+use sparkvla_eval::task::{Family, Split, Subtask, Task, is_hidden};
+
+fn policy(baseline: Baseline) -> Policy {
+    Policy { baseline, planner: PlannerChoice::Oracle, models: None, horizon: 50 }
+}
+
+fn key(condition: Condition, case: usize) -> EpisodeKey {
+    EpisodeKey { condition, case, rollout: 0 }
+}
+
+#[test]
+fn the_scripted_expert_solves_held_out_ideal_cases() {
+    let mut sim = Sim::new(32, true).unwrap();
+    let config = SuiteConfig::default();
+    let expert = policy(Baseline::Expert);
+    let cases = 20;
+    let solved = (0..cases)
+        .filter(|&case| {
+            run_episode(&mut sim, &expert, &key(Condition::Ideal, case), &config, false).unwrap().success
+        })
+        .count();
+    assert!(solved * 100 >= 95 * cases, "the expert solved {solved}/{cases}");
+}
+
+#[test]
+fn grasping_carries_an_object_and_a_handle_slides_its_drawer() {
+    let mut sim = Sim::new(32, false).unwrap();
+    let task = Task::generate(Family::Restock, Split::Test.seed(Family::Restock, 0));
+    sim.reset(&task.layout);
+    let open = task.subtasks[0];
+    let Subtask::Open(d) = open else { panic!("restock starts by opening") };
+    let mut held_handle = false;
+    for _ in 0..150 {
+        let world = sim.world();
+        if open.done(&world) {
+            break;
+        }
+        held_handle |= world.held == Some(Grip::Handle(d));
+        sim.step(&skill::act(&open, &world));
+    }
+    assert!(held_handle, "the handle was never grasped");
+    assert!(open.done(&sim.world()), "drawer {d} at {}", sim.world().drawers[d]);
+    // Closing on nothing does not grasp the object the gripper then moves onto.
+    let object = task.subtasks[1].related_object().unwrap();
+    let target = sim.world().objects[object];
+    for _ in 0..10 {
+        sim.step(&[0.0, 0.0, 1.0, 0.0, 0.0, 0.0, -1.0]);
+    }
+    let mut closed = [0.0f32; 7];
+    closed[6] = 1.0;
+    sim.step(&closed);
+    assert_eq!(sim.world().held, None, "closed in the air");
+    let hand = sim.world().hand;
+    for _ in 0..40 {
+        let mut a = closed;
+        for axis in 0..3 {
+            let goal = target[axis] + if axis == 2 { scene::GRASP_OFFSET } else { 0.0 };
+            a[axis] = ((goal - sim.world().hand[axis]) / 0.015).clamp(-1.0, 1.0) as f32;
+        }
+        sim.step(&a);
+    }
+    assert_ne!(sim.world().hand, hand);
+    assert_eq!(sim.world().held, None);
+}
+
+#[test]
+fn dynamic_randomization_moves_one_object_per_subtask_ten_steps_in_alternating_directions() {
+    let mut sim = Sim::new(32, true).unwrap();
+    let config = SuiteConfig::default();
+    for case in 0..2 {
+        let result = run_episode(
+            &mut sim,
+            &policy(Baseline::Expert),
+            &key(Condition::DynamicRandomization, case),
+            &config,
+            false,
+        )
+        .unwrap();
+        let task = Condition::DynamicRandomization.task(case);
+        let onsets: Vec<usize> =
+            std::iter::once(0).chain(result.switches.iter().copied()).take(result.switches.len()).collect();
+        assert_eq!(
+            result.perturbations.len(),
+            result.switches.len(),
+            "one move per subtask that ran 10 steps"
+        );
+        let mut sign = 1.0;
+        for (p, onset) in result.perturbations.iter().zip(&onsets) {
+            assert_eq!(p.step, onset + RANDOMIZATION_DELAY);
+            let dy = p.to[1] - p.from[1];
+            let expected = (p.from[1] + sign * RANDOMIZATION_SHIFT).clamp(-0.3, 0.3) - p.from[1];
+            assert!((dy - expected).abs() < 1e-9, "moved by {dy}, expected {expected}");
+            assert_eq!((p.to[0], p.from[0]), (p.from[0], p.to[0]), "only y changes");
+            sign = -sign;
+        }
+        assert_eq!(task, Condition::Ideal.task(case), "the same case as ideal");
+    }
+    let ideal =
+        run_episode(&mut sim, &policy(Baseline::Expert), &key(Condition::Ideal, 0), &config, false).unwrap();
+    assert!(ideal.perturbations.is_empty());
+}
+
+#[test]
+fn dynamic_observation_starts_with_the_first_subtask_done_and_memory_cases_hide_the_target() {
+    let mut sim = Sim::new(32, true).unwrap();
+    let config = SuiteConfig::default();
+    let oracle = policy(Baseline::FixedOracle(10));
+    let result =
+        run_episode(&mut sim, &oracle, &key(Condition::DynamicObservation, 0), &config, false).unwrap();
+    let first = &result.decisions[0];
+    assert_eq!(
+        (first.subtask, first.done, first.chosen),
+        (0, true, 0),
+        "the first goal holds at the first decision"
+    );
+    assert_eq!(result.commands[0], Condition::DynamicObservation.task(0).subtasks[0].command());
+    assert_eq!(result.switches[0], 0, "the oracle stops at once");
+
+    let task = Condition::MemoryExploration.task(0);
+    sim.reset(&task.layout);
+    let object = task.subtasks.iter().find_map(Subtask::related_object).unwrap();
+    assert!(is_hidden(&sim.world(), object));
+    let recall = Condition::MemoryExecution.task(0);
+    assert_eq!(recall.family, Family::Recall);
+    let mix = run_episode(&mut sim, &oracle, &key(Condition::Mix, 0), &config, false).unwrap();
+    assert!(mix.decisions[0].done, "mix starts after the first subtask");
+    assert!(!mix.perturbations.is_empty(), "mix randomizes");
+}
+
+#[test]
+fn collected_demonstrations_mark_each_goal_and_rollouts_include_mistakes() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut options = CollectOptions {
+        split: Split::Train,
+        kind: sparkvla_data::RecordKind::Demo,
+        episodes: 4,
+        image_size: 32,
+        workers: 2,
+        suite: SuiteConfig::default(),
+    };
+    let summary = collect(&dir.path().join("demos"), &options, &|| {}).unwrap();
+    assert_eq!(summary.episodes, 4);
+    assert_eq!(summary.segments_done, summary.segments, "demonstrations complete every subtask");
+    let dataset = sparkvla_data::Dataset::open(dir.path().join("demos")).unwrap();
+    assert_eq!(dataset.episodes().len(), 4);
+    options.kind = sparkvla_data::RecordKind::Rollout;
+    options.suite.rollout.stop_when_not_done = 0.5;
+    let rollouts = collect(&dir.path().join("rollouts"), &options, &|| {}).unwrap();
+    assert!(rollouts.segments_done < rollouts.segments, "frequent early stops leave subtasks unfinished");
+}

@@ -1,0 +1,39 @@
+#!/usr/bin/env bash
+# The whole mini pipeline on a fresh machine: MuJoCo set-up → collect demonstrations and
+# rollouts in the robocerebra-mini suite → priority labels → train the mini planner and
+# selector → closed-loop evaluation on all six conditions, with the baselines on the same
+# held-out cases → one report. Everything lands in runs/quickstart (override with RUN=DIR;
+# CASES=N sets the held-out cases per condition).
+set -euo pipefail
+root=$(cd "$(dirname "$0")/.." && pwd)
+cd "$root"
+run=${RUN:-runs/quickstart}
+cases=${CASES:-4}
+started=$(date +%s)
+elapsed() { echo "[$(( $(date +%s) - started )) s] $*"; }
+
+bash scripts/setup-mujoco.sh
+cargo build --release --quiet
+bin=${CARGO_TARGET_DIR:-target}/release/sparkvla
+rm -rf "$run"
+mkdir -p "$run"
+elapsed "collecting"
+"$bin" collect --split train --kind demo --episodes 40 --out "$run/demos"
+"$bin" collect --split train --kind rollout --episodes 40 --out "$run/rollouts"
+"$bin" collect --split val --kind demo --episodes 8 --out "$run/demos-val"
+"$bin" collect --split val --kind rollout --episodes 8 --out "$run/rollouts-val"
+"$bin" labels build --dataset "$run/demos" --dataset "$run/rollouts" --out "$run/labels" --config configs/labels.toml
+"$bin" labels build --dataset "$run/demos-val" --dataset "$run/rollouts-val" --out "$run/labels-val" --config configs/labels.toml
+elapsed "training the planner and the selector"
+"$bin" train --config configs/mini.toml --set data.labels="$run/labels" --set data.validation="$run/labels-val" \
+    --set train.run_dir="$run/train"
+"$bin" eval offline --checkpoint "$run/train" --labels "$run/labels-val" --out "$run/eval/offline"
+elapsed "closed-loop evaluation"
+"$bin" eval sim --checkpoint "$run/train" --conditions all --cases "$cases" --out "$run/eval/selector"
+for baseline in fixed-10-oracle fixed-25-oracle fixed-50-oracle expert; do
+  "$bin" eval sim --baseline "$baseline" --conditions all --cases "$cases" --out "$run/eval/$baseline" > /dev/null
+done
+"$bin" eval merge --out "$run/eval/all" --inputs "$run/eval/selector" "$run/eval/fixed-10-oracle" \
+    "$run/eval/fixed-25-oracle" "$run/eval/fixed-50-oracle" "$run/eval/expert"
+"$bin" bench rollout --checkpoint "$run/train"
+elapsed "done: the comparison is in $run/eval/all/report.md"

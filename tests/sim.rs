@@ -1,0 +1,184 @@
+//! The MuJoCo suite end to end: `collect` demonstrations and rollouts, label and train a
+//! tiny run on them, `eval sim` the selector with its trained planner and a baseline, an
+//! interrupted evaluation resumes without redoing episodes, shards merge, and mistakes are
+//! one-line errors.
+
+use std::path::Path;
+
+mod common;
+use common::{ok, sparkvla};
+
+fn collect(dir: &Path, name: &str, split: &str, kind: &str, episodes: &str) -> String {
+    let out = dir.join(name).display().to_string();
+    let printed = ok(&[
+        "collect",
+        "--split",
+        split,
+        "--kind",
+        kind,
+        "--episodes",
+        episodes,
+        "--out",
+        &out,
+        "--workers",
+        "2",
+    ]);
+    assert!(printed.contains(&format!("collected {episodes} {kind} episodes")), "{printed}");
+    out
+}
+
+fn lines(path: &Path) -> usize {
+    std::fs::read_to_string(path).unwrap().lines().count()
+}
+
+#[test]
+fn collect_train_and_evaluate_in_the_simulator_with_resume_and_merge() {
+    let dir = tempfile::tempdir().unwrap();
+    let demos = collect(dir.path(), "demos", "train", "demo", "4");
+    let rollouts = collect(dir.path(), "rollouts", "train", "rollout", "4");
+    let labels = dir.path().join("labels").display().to_string();
+    let printed = ok(&[
+        "labels",
+        "build",
+        "--dataset",
+        &demos,
+        "--dataset",
+        &rollouts,
+        "--out",
+        &labels,
+        "--config",
+        "configs/labels.toml",
+    ]);
+    assert!(printed.contains("from 8 records of 2 datasets"), "{printed}");
+
+    let run = dir.path().join("run");
+    let sets = [
+        format!("data.labels={labels}"),
+        "data.validation=".to_string(),
+        format!("train.run_dir={}", run.display()),
+        "train.planner.steps=2".into(),
+        "train.planner.batch=4".into(),
+        "train.planner.warmup=1".into(),
+        "train.selector.steps=2".into(),
+        "train.selector.batch=4".into(),
+        "train.selector.warmup=1".into(),
+    ];
+    let mut args = vec!["train".to_string(), "--config".into(), "configs/mini.toml".into()];
+    for set in &sets {
+        args.extend(["--set".to_string(), set.clone()]);
+    }
+    ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
+
+    // The selector with its trained planner on two conditions, one case each.
+    let eval = dir.path().join("eval");
+    let eval_str = eval.display().to_string();
+    let run_str = run.display().to_string();
+    let sim_args = [
+        "eval",
+        "sim",
+        "--checkpoint",
+        &run_str,
+        "--conditions",
+        "ideal,mix",
+        "--cases",
+        "1",
+        "--out",
+        &eval_str,
+        "--workers",
+        "2",
+    ];
+    let printed = ok(&sim_args);
+    assert!(
+        printed
+            .contains("| Policy | Ideal | Dyn. Rand. | Dyn. Obs. | Mem. Expl. | Mem. Exec. | Mix | Avg. |"),
+        "{printed}"
+    );
+    assert!(printed.contains("eval sim: 2 episodes run, 0 resumed"), "{printed}");
+    let results = eval.join("results.jsonl");
+    assert_eq!(lines(&results), 2);
+    let text = std::fs::read_to_string(&results).unwrap();
+    for line in text.lines() {
+        let result: serde_json::Value = serde_json::from_str(line).unwrap();
+        assert_eq!(result["policy"], "selector");
+        assert!(result.get("error").is_none(), "{line}");
+        assert!(!result["decisions"].as_array().unwrap().is_empty());
+        // The timeline cases keep the selector's softmax over [STOP, 1..50].
+        assert_eq!(result["decisions"][0]["softmax"].as_array().unwrap().len(), 51);
+    }
+    for file in [
+        "report.md",
+        "report.json",
+        "prefix-lengths-selector.svg",
+        "timeline-selector-ideal-case0-rollout0.svg",
+    ] {
+        assert!(eval.join(file).exists(), "{file} missing");
+    }
+
+    // An interruption that cut the last line: that episode is redone, the other is kept.
+    let mut cut = text.lines().next().unwrap().to_string();
+    cut.push('\n');
+    cut.push_str(&text.lines().nth(1).unwrap()[..40]);
+    std::fs::write(&results, cut).unwrap();
+    let printed = ok(&sim_args);
+    assert!(printed.contains("eval sim: 1 episodes run, 1 resumed"), "{printed}");
+    assert_eq!(lines(&results), 2);
+    let printed = ok(&sim_args);
+    assert!(printed.contains("eval sim: 0 episodes run, 2 resumed"), "{printed}");
+
+    // Other settings into the same directory are refused rather than mixed.
+    let mut other = sim_args.to_vec();
+    other[7] = "2";
+    let out = sparkvla(&other);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("other settings"));
+
+    // A baseline in two shards, merged with the selector's results into one table.
+    let mut shards = Vec::new();
+    for shard in ["0/2", "1/2"] {
+        let out = dir.path().join(format!("fixed-{}", &shard[..1])).display().to_string();
+        ok(&[
+            "eval",
+            "sim",
+            "--baseline",
+            "fixed-10-oracle",
+            "--conditions",
+            "ideal,mix",
+            "--cases",
+            "1",
+            "--out",
+            &out,
+            "--shard",
+            shard,
+            "--workers",
+            "1",
+        ]);
+        shards.push(out);
+    }
+    let merged = dir.path().join("merged").display().to_string();
+    let printed = ok(&["eval", "merge", "--inputs", &eval_str, &shards[0], &shards[1], "--out", &merged]);
+    assert!(printed.contains("eval merge: 4 episodes"), "{printed}");
+    assert!(printed.contains("| fixed-10-oracle |") && printed.contains("| selector |"), "{printed}");
+}
+
+#[test]
+fn simulator_mistakes_are_one_line_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("x").display().to_string();
+    let cases: [(&[&str], &str); 5] = [
+        (&["eval", "sim", "--out", &out], "needs --checkpoint"),
+        (&["eval", "sim", "--baseline", "fixed-0-oracle", "--out", &out], "unknown baseline"),
+        (
+            &["eval", "sim", "--baseline", "expert", "--conditions", "foggy", "--out", &out],
+            "unknown condition",
+        ),
+        (&["eval", "sim", "--baseline", "expert", "--shard", "2/2", "--out", &out], "--shard"),
+        (&["collect", "--suite", "libero", "--episodes", "1", "--out", &out], "unknown suite"),
+    ];
+    for (args, expected) in cases {
+        let result = sparkvla(args);
+        assert!(!result.status.success(), "{args:?} succeeded");
+        let stderr = String::from_utf8_lossy(&result.stderr);
+        assert!(stderr.contains(expected), "{args:?}: {stderr}");
+        assert_eq!(stderr.trim().lines().count(), 1, "{args:?}: {stderr}");
+    }
+}
