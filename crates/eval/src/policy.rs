@@ -16,7 +16,7 @@ use sparkvla_model::weights::load_trainable;
 use sparkvla_train::checkpoint;
 use sparkvla_train::config::{Phase, RunConfig};
 use sparkvla_train::corpus::Corpus;
-use sparkvla_train::phases::PlannerSource;
+use sparkvla_train::phases::{PlannerSource, selector_structure};
 use sparkvla_train::trainer::CONFIG;
 use std::path::{Path, PathBuf};
 
@@ -80,8 +80,7 @@ impl TrainedModels {
         let state_norm = stats.feature(keys::OBS_STATE, &stats_path)?.quantile_normalizer();
         let action_norm = stats.feature(keys::ACTION, &stats_path)?.quantile_normalizer();
         let planner = source.load(&preset, device)?;
-        let mut selector =
-            Selector::from_planner(&preset.selector_config(), &planner, device).with_lora(&preset.lora);
+        let mut selector = selector_structure(&config, &planner, device);
         load_trainable(&mut selector, &dir.join(checkpoint::WEIGHTS))?;
         Ok(Self {
             checkpoint: dir,

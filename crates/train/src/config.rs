@@ -169,6 +169,20 @@ pub struct SelectorPhase {
     pub lambda_stop: f64,
     /// Planner checkpoint the selector starts from; empty for this run's planner phase.
     pub planner: PathBuf,
+    /// Whether the selector phase keeps the planner's vision tower frozen (the paper's
+    /// choice, on pretrained SigLIP weights) or trains it at the heads' rate.
+    pub vision: SelectorVision,
+}
+
+/// What the selector phase does with the vision tower it shares with the planner.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SelectorVision {
+    /// Frozen: the planner's features as they are.
+    Frozen,
+    /// Trained with the selector's loss (for towers trained from scratch, whose planner
+    /// phase needs little from the images).
+    Trained,
 }
 
 /// Peak learning rates of the selector's parameter groups (supplement: 3e-5, 3e-4, 1e-4).
@@ -300,6 +314,7 @@ impl RunConfig {
                     lr: SelectorRates { lora: 3e-5, heads: 3e-4, coordinates: 1e-4 },
                     lambda_stop: 1.0,
                     planner: PathBuf::new(),
+                    vision: SelectorVision::Frozen,
                 },
             },
         }

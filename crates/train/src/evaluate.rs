@@ -5,7 +5,6 @@ use std::path::{Path, PathBuf};
 
 use burn::tensor::Device;
 use serde::Serialize;
-use sparkvla_model::Selector;
 use sparkvla_model::weights::load_trainable;
 
 use crate::checkpoint;
@@ -13,7 +12,7 @@ use crate::config::{Phase, RunConfig};
 use crate::corpus::Corpus;
 use crate::error::{Result, TrainError};
 use crate::offline::OfflineMetrics;
-use crate::phases::{AnchorSources, PlannerSource, evaluate_selector};
+use crate::phases::{AnchorSources, PlannerSource, evaluate_selector, selector_structure};
 use crate::plot::Histogram;
 use crate::trainer::CONFIG;
 
@@ -85,8 +84,7 @@ pub fn evaluate_offline(
         config.data.episode_cache,
         device,
     )?;
-    let mut selector = Selector::from_planner(&config.model.selector_config(), &planner, device)
-        .with_lora(&config.model.lora);
+    let mut selector = selector_structure(&config, &planner, device);
     load_trainable(&mut selector, &dir.join(checkpoint::WEIGHTS))?;
     let ids = corpus.spread(corpus.labels.table.len());
     let total = ids.len();

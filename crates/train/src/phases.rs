@@ -14,11 +14,11 @@ use sparkvla_model::context::Commands;
 use sparkvla_model::planner::{Planner, PlannerConfig};
 use sparkvla_model::tokenizer::CommandTokenizer;
 use sparkvla_model::weights::{load_module, load_planner, load_trainable, save_module, save_trainable};
-use sparkvla_model::{ModelPreset, Selector, SelectorConfig, SelectorInput};
+use sparkvla_model::{ModelPreset, Selector, SelectorInput};
 
 use crate::batch::{decision_tensors, onset_prompt, pixels};
 use crate::checkpoint::{self, TrainerState};
-use crate::config::{Phase, PlannerMode, RunConfig};
+use crate::config::{Phase, PlannerMode, RunConfig, SelectorVision};
 use crate::corpus::{Corpus, unjittered};
 use crate::error::{Result, TrainError};
 use crate::loss::{SelectorTargets, selector_loss};
@@ -288,7 +288,6 @@ impl PlannerSource {
 #[derive(Debug)]
 pub struct SelectorPhaseModel<'a> {
     config: &'a RunConfig,
-    selector: SelectorConfig,
     planner: PlannerSource,
     anchors: AnchorSources,
     validation: Option<(&'a Corpus, Vec<SampleId>, AnchorSources)>,
@@ -351,20 +350,26 @@ impl<'a> SelectorPhaseModel<'a> {
             )),
             None => None,
         };
-        Ok(Self {
-            config,
-            selector: config.model.selector_config(),
-            planner: planner_source,
-            anchors,
-            validation,
-            batch,
-        })
+        Ok(Self { config, planner: planner_source, anchors, validation, batch })
     }
 
     fn structure(&self, device: &Device) -> Result<Selector> {
         let planner = self.planner.load(&self.config.model, device)?;
-        Ok(Selector::from_planner(&self.selector, &planner, device).with_lora(&self.selector.lora))
+        Ok(selector_structure(self.config, &planner, device))
     }
+}
+
+/// The selector a run trains on `planner`: its heads fresh, LoRA on the context layers, the
+/// rest of the shared planner frozen, the vision tower as `train.selector.vision` says.
+/// Evaluation builds the same structure, so a checkpoint's trainable tensors fit it.
+pub fn selector_structure(config: &RunConfig, planner: &Planner, device: &Device) -> Selector {
+    let selector_config = config.model.selector_config();
+    let mut selector =
+        Selector::from_planner(&selector_config, planner, device).with_lora(&selector_config.lora);
+    if config.train.selector.vision == SelectorVision::Trained {
+        selector.vision = selector.vision.set_require_grad(true);
+    }
+    selector
 }
 
 /// Scores of a batch of decisions, `[b, H + 1]`, and their validity.
@@ -518,4 +523,40 @@ fn describe<M: Module>(model: &M, config: &RunConfig) -> String {
         count.1 as f64 / 1e6,
         config.train.devices.join(",")
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::module::{ModuleVisitor, Param};
+
+    fn trainable<M: Module>(module: &M) -> usize {
+        struct Count(usize);
+        impl ModuleVisitor for Count {
+            fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+                if param.is_require_grad() {
+                    self.0 += param.val().shape().num_elements();
+                }
+            }
+        }
+        let mut count = Count(0);
+        module.visit(&mut count);
+        count.0
+    }
+
+    #[test]
+    fn the_vision_setting_freezes_or_trains_the_shared_tower() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/mini.toml");
+        // Gradients are only required on an autodiff device, as in training.
+        let device = Device::flex().autodiff();
+        let frozen = RunConfig::load(&path, &[]).unwrap();
+        let trained = RunConfig::load(&path, &["train.selector.vision=trained".into()]).unwrap();
+        // Separate planners: lazily initialised parameters share their gradient setting
+        // with the clones `from_planner` takes.
+        let a = selector_structure(&frozen, &frozen.model.planner_config().init(&device), &device);
+        let b = selector_structure(&trained, &trained.model.planner_config().init(&device), &device);
+        assert_eq!(trainable(&a.vision), 0);
+        assert_eq!(trainable(&b.vision), b.vision.num_params());
+        assert_eq!(trainable(&b) - trainable(&a), b.vision.num_params(), "nothing else changes");
+    }
 }
