@@ -163,6 +163,9 @@ pub fn run_episode(
                     let started = Instant::now();
                     let scores = models.scores(&observation, &command, anchor.clone(), &chunk)?;
                     result.decision_seconds += started.elapsed().as_secs_f64();
+                    if let Some(bad) = scores.iter().find(|s| !s.is_finite()) {
+                        return Err(EvalError::Invalid(format!("the selector scored a candidate {bad}")));
+                    }
                     let choice = match sparkvla_model::selector::decide(&scores, &vec![true; scores.len()]) {
                         sparkvla_model::selector::Decision::Stop => Choice::Stop,
                         sparkvla_model::selector::Decision::Prefix(n) => Choice::Prefix(n),
@@ -266,7 +269,7 @@ pub fn episode_keys(
     rollouts: usize,
     shard: (usize, usize),
 ) -> Vec<EpisodeKey> {
-    let mut keys = Vec::with_capacity(conditions.len() * cases * rollouts);
+    let mut keys = Vec::new();
     for &condition in conditions {
         for case in 0..cases {
             for rollout in 0..rollouts {

@@ -114,11 +114,11 @@ pub fn collect(out: &Path, options: &CollectOptions, progress: &(dyn Fn() + Sync
         )?;
         // Written in case order, whatever order the workers finished in.
         for (_, episode) in finished {
-            summary.attempted += 1;
-            let Some(episode) = episode else { continue };
             if summary.episodes == options.episodes {
                 break;
             }
+            summary.attempted += 1;
+            let Some(episode) = episode else { continue };
             summary.frames += episode.action.len() / ACTION_DIM;
             summary.segments += episode.segments.len();
             summary.segments_done += episode.segments.iter().filter(|s| s.tau.is_some()).count();

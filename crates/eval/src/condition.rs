@@ -96,8 +96,8 @@ impl Condition {
         }
     }
 
-    /// The held-out task of case `case`. Ideal and both dynamic conditions share cases, so
-    /// their success rates differ only by the perturbation.
+    /// The held-out task of case `case`. Ideal and both dynamic conditions share cases (task
+    /// and layout); the executor's and the perturbations' draws are per condition.
     pub fn task(self, case: usize) -> Task {
         let families = self.families();
         let family = families[case % families.len()];

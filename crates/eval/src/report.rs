@@ -205,6 +205,10 @@ impl Report {
 pub fn timeline_svg(result: &EpisodeResult) -> Option<String> {
     let rows: Vec<&Vec<f32>> = result.decisions.iter().map(|d| d.softmax.as_ref()).collect::<Option<_>>()?;
     let candidates = rows.first()?.len();
+    // Results from elsewhere (a merge) may not fit a plot of this width.
+    if rows.iter().any(|r| r.len() != candidates) || result.decisions.iter().any(|d| d.chosen >= candidates) {
+        return None;
+    }
     let (cell_w, cell_h) = (8.0f64, 4.0f64);
     let (left, top) = (60.0, 40.0);
     let width = left + cell_w * rows.len() as f64 + 20.0;
@@ -300,6 +304,15 @@ mod tests {
         assert!((recall - 200.0 / 3.0).abs() < 1e-9);
         assert_eq!(all.mean_prefix(), 15.0);
         let table = report.markdown();
+        // A timeline needs every decision's softmax, and a chosen candidate inside it.
+        let mut timeline = episode(Condition::Ideal, true, &[(1, false), (0, true)]);
+        assert!(timeline_svg(&timeline).is_none());
+        for d in &mut timeline.decisions {
+            d.softmax = Some(vec![0.5, 0.5]);
+        }
+        assert!(timeline_svg(&timeline).unwrap().contains("<svg"));
+        timeline.decisions[0].chosen = 7;
+        assert!(timeline_svg(&timeline).is_none(), "a chosen candidate outside the softmax");
         assert!(
             table.contains("| selector | 50.0 (1/2) | – | – | – | – | 100.0 (1/1) | 66.7 (2/3) |"),
             "{table}"

@@ -100,9 +100,9 @@ impl EpisodeResult {
     }
 
     /// The record of an episode that failed with `error`.
-    pub fn failed(key: EpisodeKey, policy: String, error: String) -> Self {
+    pub fn failed(key: EpisodeKey, policy: String, seed: u64, error: String) -> Self {
         let task = key.condition.task(key.case);
-        let mut result = Self::new(key, policy, &task, 0);
+        let mut result = Self::new(key, policy, &task, seed);
         result.error = Some(error);
         result
     }
@@ -215,6 +215,12 @@ pub fn merge(inputs: &[PathBuf], out: &Path) -> Result<Vec<EpisodeResult>> {
     std::fs::create_dir_all(out).map_err(|e| EvalError::io(out, e))?;
     let path = out.join(RESULTS);
     let temporary = out.join(format!("{RESULTS}.partial"));
+    // What an interrupted merge left must not be published with this one.
+    match std::fs::remove_file(&temporary) {
+        Ok(()) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+        Err(e) => return Err(EvalError::io(&temporary, e)),
+    }
     {
         let mut writer = ResultsWriter::append(&temporary)?;
         for (_, result) in merged.values() {
@@ -264,7 +270,11 @@ mod tests {
                 writer.write(&result(case)).unwrap();
             }
         }
+        // A stale temporary file of an interrupted merge is not published.
+        std::fs::create_dir_all(dir.path().join("all")).unwrap();
+        std::fs::write(dir.path().join("all").join(format!("{RESULTS}.partial")), b"{\"cut").unwrap();
         let merged = merge(&[a.clone(), b.clone()], &dir.path().join("all")).unwrap();
+        assert_eq!(read(&dir.path().join("all").join(RESULTS)).unwrap(), merged);
         assert_eq!(merged.iter().map(|r| r.key.case).collect::<Vec<_>>(), vec![0, 1, 2]);
         let mut changed = result(2);
         changed.success = true;

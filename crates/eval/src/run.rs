@@ -124,44 +124,56 @@ pub fn evaluate(out: &Path, options: &SimOptions, progress: &dyn Fn(usize, usize
     let mut done = resumed;
     let mut probe = probe;
     let init = std::sync::Mutex::new(&mut probe);
-    workers::run(
-        &todo,
-        options.workers,
-        || {
-            let models = match init.lock().unwrap_or_else(|p| p.into_inner()).take() {
-                Some(models) => Some(models),
-                None => options
-                    .checkpoint
-                    .as_ref()
-                    .map(|c| TrainedModels::load(c, &options.device))
-                    .transpose()?,
-            };
-            let policy = Policy { baseline: options.baseline.clone(), planner, models, horizon };
-            Ok((Sim::new(image_size, true)?, policy))
-        },
-        |sim, policy, i| {
-            let key = &keys[i];
-            let keep = key.case < options.suite.timeline_cases && key.rollout == 0;
-            let outcome = catch_unwind(AssertUnwindSafe(|| {
-                closed_loop::run_episode(sim, policy, key, &options.suite, keep)
-            }));
-            match outcome {
-                Ok(Ok(result)) => result,
-                Ok(Err(e)) => EpisodeResult::failed(key.clone(), policy.name(), e.to_string()),
-                Err(panic) => EpisodeResult::failed(
-                    key.clone(),
-                    policy.name(),
-                    format!("panic: {}", panic_text(&panic)),
-                ),
-            }
-        },
-        |_, result| {
-            writer.write(&result)?;
-            done += 1;
-            progress(done, total);
-            Ok(())
-        },
-    )?;
+    // A finished directory only gets its report again: no renderer, no models.
+    if !todo.is_empty() {
+        workers::run(
+            &todo,
+            options.workers,
+            || {
+                // The first worker takes the models loaded above; the others load their
+                // own, outside the lock.
+                let taken = init.lock().unwrap_or_else(|p| p.into_inner()).take();
+                let models = match taken {
+                    Some(models) => Some(models),
+                    None => options
+                        .checkpoint
+                        .as_ref()
+                        .map(|c| TrainedModels::load(c, &options.device))
+                        .transpose()?,
+                };
+                let policy = Policy { baseline: options.baseline.clone(), planner, models, horizon };
+                Ok((Sim::new(image_size, true)?, policy))
+            },
+            |sim, policy, i| {
+                let key = &keys[i];
+                let keep = key.case < options.suite.timeline_cases && key.rollout == 0;
+                let outcome = catch_unwind(AssertUnwindSafe(|| {
+                    closed_loop::run_episode(sim, policy, key, &options.suite, keep)
+                }));
+                let seed = closed_loop::episode_seed(key);
+                match outcome {
+                    Ok(Ok(result)) => Ok(result),
+                    // The machine's fault, not the policy's: the run stops, a resume redoes it.
+                    Ok(Err(e @ (EvalError::Render(_) | EvalError::Mujoco(_) | EvalError::Io { .. }))) => {
+                        Err(e)
+                    }
+                    Ok(Err(e)) => Ok(EpisodeResult::failed(key.clone(), policy.name(), seed, e.to_string())),
+                    Err(panic) => Ok(EpisodeResult::failed(
+                        key.clone(),
+                        policy.name(),
+                        seed,
+                        format!("panic: {}", panic_text(&panic)),
+                    )),
+                }
+            },
+            |_, result: Result<EpisodeResult>| {
+                writer.write(&result?)?;
+                done += 1;
+                progress(done, total);
+                Ok(())
+            },
+        )?;
+    }
     drop(writer);
     let results = results::read(&results_path)?;
     let report = write_report(out, &results, horizon)?;
