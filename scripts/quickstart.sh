@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # The whole mini pipeline on a fresh machine: MuJoCo set-up → collect demonstrations and
 # rollouts in the robocerebra-mini suite → priority labels → train the mini planner and
-# selector → closed-loop evaluation on all six conditions, with the baselines on the same
-# held-out cases → one report. Everything lands in runs/quickstart (override with RUN=DIR;
+# selector, and the stop-head baseline on the same planner → closed-loop evaluation on all
+# six conditions, with the baselines on the same held-out cases → one report. Everything lands in runs/quickstart (override with RUN=DIR;
 # CASES=N sets the held-out cases per condition).
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
@@ -28,12 +28,22 @@ elapsed "training the planner and the selector"
 "$bin" train --config configs/mini.toml --set data.labels="$run/labels" --set data.validation="$run/labels-val" \
     --set train.run_dir="$run/train"
 "$bin" eval offline --checkpoint "$run/train" --labels "$run/labels-val" --out "$run/eval/offline"
+elapsed "training the stop-head baseline on the same planner, labels and budget"
+"$bin" train --config configs/mini.toml --set data.labels="$run/labels" --set data.validation="$run/labels-val" \
+    --set train.run_dir="$run/train-stop-head" --set 'train.phases=["selector"]' \
+    --set train.selector.planner="$run/train/planner" --set train.selector.objective=stop-head
 elapsed "closed-loop evaluation"
 "$bin" eval sim --checkpoint "$run/train" --conditions all --cases "$cases" --out "$run/eval/selector"
+inputs=("$run/eval/selector")
+for n in 10 25 50; do
+  "$bin" eval sim --baseline "fixed-$n-stop-head" --checkpoint "$run/train-stop-head" --conditions all \
+      --cases "$cases" --out "$run/eval/fixed-$n-stop-head" > /dev/null
+  inputs+=("$run/eval/fixed-$n-stop-head")
+done
 for baseline in fixed-10-oracle fixed-25-oracle fixed-50-oracle expert; do
   "$bin" eval sim --baseline "$baseline" --conditions all --cases "$cases" --out "$run/eval/$baseline" > /dev/null
+  inputs+=("$run/eval/$baseline")
 done
-"$bin" eval merge --out "$run/eval/all" --inputs "$run/eval/selector" "$run/eval/fixed-10-oracle" \
-    "$run/eval/fixed-25-oracle" "$run/eval/fixed-50-oracle" "$run/eval/expert"
+"$bin" eval merge --out "$run/eval/all" --inputs "${inputs[@]}"
 "$bin" bench rollout --checkpoint "$run/train"
 elapsed "done: the comparison is in $run/eval/all/report.md"

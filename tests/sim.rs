@@ -154,9 +154,37 @@ fn collect_train_and_evaluate_in_the_simulator_with_resume_and_merge() {
         ]);
         shards.push(out);
     }
+
+    // The stop-head baseline: the same planner and labels, the stop-head objective.
+    let head = dir.path().join("head");
+    let mut args = vec!["train".to_string(), "--config".into(), "configs/mini.toml".into()];
+    for set in sets.iter().filter(|s| !s.starts_with("train.run_dir")).cloned().chain([
+        format!("train.run_dir={}", head.display()),
+        "train.phases=[\"selector\"]".into(),
+        format!("train.selector.planner={}", run.join("planner").display()),
+        "train.selector.objective=stop-head".into(),
+    ]) {
+        args.extend(["--set".to_string(), set]);
+    }
+    ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    let head_str = head.display().to_string();
+    let head_eval = dir.path().join("head-eval").display().to_string();
+    let base = ["eval", "sim", "--conditions", "ideal", "--cases", "1", "--workers", "1", "--checkpoint"];
+    let printed =
+        ok(&[&base[..], &[&head_str, "--baseline", "fixed-10-stop-head", "--out", &head_eval]].concat());
+    assert!(printed.contains("| fixed-10-stop-head |"), "{printed}");
+    // A checkpoint of the other objective is refused, both ways.
+    let wrong = dir.path().join("wrong").display().to_string();
+    for (checkpoint, baseline) in [(&run_str, "fixed-10-stop-head"), (&head_str, "selector")] {
+        let out =
+            sparkvla(&[&base[..], &[checkpoint.as_str(), "--baseline", baseline, "--out", &wrong]].concat());
+        assert!(String::from_utf8_lossy(&out.stderr).contains("train.selector.objective"), "{baseline}");
+    }
+
     let merged = dir.path().join("merged").display().to_string();
-    let printed = ok(&["eval", "merge", "--inputs", &eval_str, &shards[0], &shards[1], "--out", &merged]);
-    assert!(printed.contains("eval merge: 4 episodes"), "{printed}");
+    let printed =
+        ok(&["eval", "merge", "--inputs", &eval_str, &shards[0], &shards[1], &head_eval, "--out", &merged]);
+    assert!(printed.contains("eval merge: 5 episodes"), "{printed}");
     assert!(printed.contains("| fixed-10-oracle |") && printed.contains("| selector |"), "{printed}");
 }
 

@@ -18,6 +18,7 @@ use crate::sim::Sim;
 use crate::skill;
 use crate::task::{Progress, Task};
 use burn::tensor::Tensor;
+use sparkvla_train::config::SelectorObjective;
 use std::time::Instant;
 
 /// Which policy ends subtasks and sizes prefixes.
@@ -27,24 +28,34 @@ pub enum Baseline {
     Selector,
     /// A fixed prefix of `n` actions, ended by the goal predicate (an oracle stop).
     FixedOracle(usize),
+    /// A fixed prefix of `n` actions, ended by an independent binary stop head trained on
+    /// the same labels and context features (`train.selector.objective = "stop-head"`;
+    /// the paper's Table 3 (a)).
+    FixedStopHead(usize),
     /// The scripted expert: the noise-free executor replanned every step with oracle stops,
     /// a reference for how solvable the cases are.
     Expert,
 }
 
 impl Baseline {
-    /// Parses `selector`, `expert` or `fixed-N-oracle`.
+    /// Parses `selector`, `expert`, `fixed-N-oracle` or `fixed-N-stop-head`.
     pub fn parse(text: &str) -> std::result::Result<Self, String> {
+        let fixed = |suffix: &str| {
+            text.strip_prefix("fixed-")
+                .and_then(|rest| rest.strip_suffix(suffix))
+                .and_then(|n| n.parse::<usize>().ok())
+                .filter(|&n| n > 0)
+        };
         match text {
             "selector" => Ok(Self::Selector),
             "expert" => Ok(Self::Expert),
-            _ => text
-                .strip_prefix("fixed-")
-                .and_then(|rest| rest.strip_suffix("-oracle"))
-                .and_then(|n| n.parse::<usize>().ok())
-                .filter(|&n| n > 0)
-                .map(Self::FixedOracle)
-                .ok_or_else(|| format!("unknown baseline {text:?} (expected selector, expert or fixed-N-oracle, e.g. fixed-25-oracle)")),
+            _ => fixed("-oracle").map(Self::FixedOracle).or_else(|| fixed("-stop-head").map(Self::FixedStopHead)).ok_or_else(
+                || {
+                    format!(
+                        "unknown baseline {text:?} (expected selector, expert, fixed-N-oracle or fixed-N-stop-head, e.g. fixed-25-oracle)"
+                    )
+                },
+            ),
         }
     }
 
@@ -53,13 +64,23 @@ impl Baseline {
         match self {
             Self::Selector => "selector".into(),
             Self::FixedOracle(n) => format!("fixed-{n}-oracle"),
+            Self::FixedStopHead(n) => format!("fixed-{n}-stop-head"),
             Self::Expert => "expert".into(),
         }
     }
 
     /// Whether the policy needs a selector checkpoint.
     pub fn needs_checkpoint(&self) -> bool {
-        matches!(self, Self::Selector)
+        matches!(self, Self::Selector | Self::FixedStopHead(_))
+    }
+
+    /// The training objective the policy's checkpoint must have.
+    pub fn objective(&self) -> Option<SelectorObjective> {
+        match self {
+            Self::Selector => Some(SelectorObjective::Unified),
+            Self::FixedStopHead(_) => Some(SelectorObjective::StopHead),
+            Self::FixedOracle(_) | Self::Expert => None,
+        }
     }
 }
 
@@ -120,7 +141,7 @@ pub fn run_episode(
     let noise = if policy.baseline == Baseline::Expert { ExecutorNoise::NONE } else { config.executor };
     let mut executor = ScriptedExecutor::new(noise, seed);
     let mut randomizer = condition.randomizes().then(|| Randomizer::new(seed));
-    let confirmations = if policy.baseline == Baseline::Selector { config.stop.confirmations } else { 1 };
+    let confirmations = if policy.baseline.objective().is_some() { config.stop.confirmations } else { 1 };
     let budget = config.steps_per_subtask * task.subtasks.len();
 
     let mut result = EpisodeResult::new(key.clone(), policy.name(), &task, seed);
@@ -172,8 +193,20 @@ pub fn run_episode(
                     };
                     (choice, keep_softmax.then(|| softmax(&scores)))
                 }
-                (Baseline::Selector, _, _) => {
-                    return Err(EvalError::Invalid("the selector policy needs a checkpoint".into()));
+                (Baseline::FixedStopHead(n), Some(models), Some(anchor)) => {
+                    let started = Instant::now();
+                    let scores = models.scores(&observation, &command, anchor.clone(), &chunk)?;
+                    result.decision_seconds += started.elapsed().as_secs_f64();
+                    if !scores[0].is_finite() {
+                        return Err(EvalError::Invalid(format!("the stop head scored {}", scores[0])));
+                    }
+                    (if scores[0] > 0.0 { Choice::Stop } else { Choice::Prefix((*n).min(chunk.len())) }, None)
+                }
+                (Baseline::Selector | Baseline::FixedStopHead(_), _, _) => {
+                    return Err(EvalError::Invalid(format!(
+                        "the {} policy needs a checkpoint",
+                        policy.baseline.name()
+                    )));
                 }
                 (Baseline::FixedOracle(n), _, _) => (
                     if subtask.done(&world) { Choice::Stop } else { Choice::Prefix((*n).min(chunk.len())) },
@@ -278,4 +311,36 @@ pub fn episode_keys(
         }
     }
     keys.into_iter().enumerate().filter(|(i, _)| i % shard.1 == shard.0).map(|(_, k)| k).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn baselines_parse_back_from_their_names() {
+        for baseline in
+            [Baseline::Selector, Baseline::Expert, Baseline::FixedOracle(25), Baseline::FixedStopHead(10)]
+        {
+            assert_eq!(Baseline::parse(&baseline.name()), Ok(baseline.clone()));
+        }
+        assert!(Baseline::parse("fixed-0-oracle").is_err());
+        assert!(Baseline::parse("fixed-ten-stop-head").is_err());
+        assert_eq!(Baseline::FixedStopHead(10).objective(), Some(SelectorObjective::StopHead));
+        assert!(
+            Baseline::FixedStopHead(10).needs_checkpoint() && !Baseline::FixedOracle(10).needs_checkpoint()
+        );
+    }
+
+    #[test]
+    fn shards_split_the_episodes_without_overlap() {
+        let all = episode_keys(&Condition::ALL, 3, 2, (0, 1));
+        let mut union: Vec<EpisodeKey> =
+            (0..4).flat_map(|i| episode_keys(&Condition::ALL, 3, 2, (i, 4))).collect();
+        union.sort();
+        let mut sorted = all.clone();
+        sorted.sort();
+        assert_eq!(union, sorted);
+        assert_eq!(all.len(), 6 * 3 * 2);
+    }
 }

@@ -14,7 +14,7 @@ use sparkvla_model::selector::{Selector, SelectorInput};
 use sparkvla_model::tokenizer::CommandTokenizer;
 use sparkvla_model::weights::load_trainable;
 use sparkvla_train::checkpoint;
-use sparkvla_train::config::{Phase, RunConfig};
+use sparkvla_train::config::{Phase, RunConfig, SelectorObjective};
 use sparkvla_train::corpus::Corpus;
 use sparkvla_train::phases::{PlannerSource, selector_structure};
 use sparkvla_train::trainer::CONFIG;
@@ -27,6 +27,8 @@ pub struct TrainedModels {
     pub checkpoint: PathBuf,
     /// Its training step.
     pub step: u64,
+    /// What its scores were trained for.
+    pub objective: SelectorObjective,
     selector: Selector,
     planner: Planner,
     tokenizer: CommandTokenizer,
@@ -85,6 +87,7 @@ impl TrainedModels {
         Ok(Self {
             checkpoint: dir,
             step: state.step,
+            objective: config.train.selector.objective,
             selector,
             planner,
             tokenizer: source.tokenizer,

@@ -92,6 +92,17 @@ pub fn evaluate(out: &Path, options: &SimOptions, progress: &dyn Fn(usize, usize
     }
     // The models are loaded once here to fail early and to size images and chunks.
     let probe = options.checkpoint.as_ref().map(|c| TrainedModels::load(c, &options.device)).transpose()?;
+    if let (Some(models), Some(wanted)) = (&probe, options.baseline.objective())
+        && models.objective != wanted
+    {
+        return Err(EvalError::Invalid(format!(
+            "{} was trained with train.selector.objective = {:?}; the {} policy needs {:?}",
+            models.checkpoint.display(),
+            models.objective,
+            options.baseline.name(),
+            wanted
+        )));
+    }
     let image_size = probe.as_ref().map_or(DEFAULT_IMAGE_SIZE, TrainedModels::image_size);
     let horizon = probe.as_ref().map_or(DEFAULT_HORIZON, TrainedModels::horizon);
     let planner = if options.baseline.needs_checkpoint() { options.planner } else { PlannerChoice::Oracle };

@@ -172,6 +172,20 @@ pub struct SelectorPhase {
     /// Whether the selector phase keeps the planner's vision tower frozen (the paper's
     /// choice, on pretrained SigLIP weights) or trains it at the heads' rate.
     pub vision: SelectorVision,
+    /// What the phase trains the scores for.
+    pub objective: SelectorObjective,
+}
+
+/// The selector phase's objective.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SelectorObjective {
+    /// The stop-aware ranking loss of Algorithm 3 over `[STOP, 1..H]`.
+    Unified,
+    /// The baseline of the paper's Table 3 (a): only `s_0`, read as an independent binary
+    /// stop logit on the same context features, trained with the same stop labels and
+    /// weights; the prefix scores are not trained (a fixed horizon runs instead).
+    StopHead,
 }
 
 /// What the selector phase does with the vision tower it shares with the planner.
@@ -315,6 +329,7 @@ impl RunConfig {
                     lambda_stop: 1.0,
                     planner: PathBuf::new(),
                     vision: SelectorVision::Frozen,
+                    objective: SelectorObjective::Unified,
                 },
             },
         }

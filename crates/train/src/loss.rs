@@ -138,3 +138,18 @@ pub fn selector_loss(scores: Tensor<2>, targets: &SelectorTargets, lambda_stop: 
     let total = rank.clone() + stop.clone() * lambda_stop;
     SelectorLoss { total, rank, stop }
 }
+
+/// The stop-head baseline's loss: `Σ_b w_stop_b · BCE(s_0_b, y_stop_b) / max(Σ_b w_stop_b, 1)`,
+/// with `s_0` alone as the logit (no ranking term, no prefix scores). `rank` is zero.
+///
+/// # Shapes
+/// - `scores`: `[b, H + 1]`, `s_0` first
+/// - every output: `[1]`
+pub fn stop_head_loss(scores: Tensor<2>, targets: &SelectorTargets) -> SelectorLoss {
+    let [b, _] = scores.dims();
+    let logit = scores.narrow(1, 0, 1).reshape([b]);
+    let terms = binary_cross_entropy(logit.clone(), targets.y_stop.clone()) * targets.w_stop.clone();
+    let stop = terms.sum() / targets.w_stop.clone().sum().clamp_min(1.0);
+    let rank = logit.sum() * 0.0;
+    SelectorLoss { total: stop.clone(), rank, stop }
+}

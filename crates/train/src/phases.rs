@@ -18,10 +18,10 @@ use sparkvla_model::{ModelPreset, Selector, SelectorInput};
 
 use crate::batch::{decision_tensors, onset_prompt, pixels};
 use crate::checkpoint::{self, TrainerState};
-use crate::config::{Phase, PlannerMode, RunConfig, SelectorVision};
+use crate::config::{Phase, PlannerMode, RunConfig, SelectorObjective, SelectorVision};
 use crate::corpus::{Corpus, unjittered};
 use crate::error::{Result, TrainError};
-use crate::loss::{SelectorTargets, selector_loss};
+use crate::loss::{SelectorTargets, selector_loss, stop_head_loss};
 use crate::offline::{OfflineAccumulator, OfflineMetrics};
 use crate::optim::{selector_rates, stable_param_ids};
 use crate::trainer::{PhaseContext, PhaseModel, StepLoss, TOKENIZER, for_each_batch};
@@ -420,11 +420,26 @@ pub fn evaluate_selector(
         }
         let (scores, _) = selector_scores(selector, &samples, anchors, tokenizer, &config.model, device)?;
         let targets = SelectorTargets::from_priorities(samples.iter().map(|s| &s.labels), device);
-        let l = selector_loss(scores.clone(), &targets, config.train.selector.lambda_stop).total;
+        let objective = config.train.selector.objective;
+        let l = match objective {
+            SelectorObjective::Unified => {
+                selector_loss(scores.clone(), &targets, config.train.selector.lambda_stop)
+            }
+            SelectorObjective::StopHead => stop_head_loss(scores.clone(), &targets),
+        }
+        .total;
         loss += f64::from(l.into_scalar::<f32>()) * samples.len() as f64;
         rows += samples.len();
         let width = config.model.horizon + 1;
-        let values: Vec<f32> = scores.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32");
+        let mut values: Vec<f32> = scores.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32");
+        if objective == SelectorObjective::StopHead {
+            // A stop head decides STOP when its logit is positive: flat zero prefix scores
+            // make the argmax do exactly that (STOP wins ties), so the stop metrics hold;
+            // the ranking metrics say nothing for this objective.
+            for row in values.chunks_mut(width) {
+                row[1..].fill(0.0);
+            }
+        }
         for (sample, row) in samples.iter().zip(values.chunks(width)) {
             accumulator.add(row, &sample.labels);
         }
@@ -466,7 +481,12 @@ impl PhaseModel for SelectorPhaseModel<'_> {
             device,
         )?;
         let targets = SelectorTargets::from_priorities(samples.iter().map(|s| &s.labels), device);
-        let loss = selector_loss(scores, &targets, self.config.train.selector.lambda_stop);
+        let loss = match self.config.train.selector.objective {
+            SelectorObjective::Unified => {
+                selector_loss(scores, &targets, self.config.train.selector.lambda_stop)
+            }
+            SelectorObjective::StopHead => stop_head_loss(scores, &targets),
+        };
         Ok(StepLoss { total: loss.total, parts: vec![("rank", loss.rank), ("stop", loss.stop)] })
     }
 

@@ -6,7 +6,7 @@ use std::path::Path;
 
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 use safetensors::{Dtype, SafeTensors};
-use sparkvla_train::loss::{SelectorTargets, selector_loss};
+use sparkvla_train::loss::{SelectorTargets, selector_loss, stop_head_loss};
 
 struct Golden(Vec<u8>);
 
@@ -122,4 +122,26 @@ fn targets_stack_the_data_crates_priorities() {
     assert_eq!(targets.rho.dims(), [2, config.horizon + 1]);
     let rho = targets.rho.into_data().convert::<i64>().try_to_vec::<i64>().unwrap();
     assert_eq!(rho[..config.horizon + 1].iter().map(|&r| r as u32).collect::<Vec<_>>(), labels[0].rho);
+}
+
+#[test]
+fn the_stop_head_loss_reads_s0_alone() {
+    // s_0 = 2 for a stop-positive sample and −1 for a negative one; the prefix scores,
+    // however large, do not enter: BCE(2, 1) = softplus(−2), BCE(−1, 0) = softplus(−1).
+    let device = Device::flex();
+    let scores =
+        Tensor::<2>::from_data(TensorData::new(vec![2.0f32, 50.0, -50.0, -1.0, 9.0, 9.0], [2, 3]), &device);
+    let targets = SelectorTargets {
+        rho: Tensor::from_data(TensorData::new(vec![2i64, 1, 0, 0, 2, 1], [2, 3]), &device),
+        valid: Tensor::from_data(TensorData::new(vec![true; 6], [2, 3]), &device),
+        y_stop: Tensor::from_data(TensorData::new(vec![1.0f32, 0.0], [2]), &device),
+        w_rank: Tensor::from_data(TensorData::new(vec![1.0f32, 1.0], [2]), &device),
+        w_stop: Tensor::from_data(TensorData::new(vec![3.0f32, 1.0], [2]), &device),
+    };
+    let loss = stop_head_loss(scores, &targets);
+    let softplus = |x: f32| (1.0 + x.exp()).ln();
+    let expected = (3.0 * softplus(-2.0) + softplus(-1.0)) / 4.0;
+    assert!((scalar(loss.stop.clone()) - expected).abs() < 1e-6);
+    assert_eq!(scalar(loss.total), scalar(loss.stop));
+    assert_eq!(scalar(loss.rank), 0.0);
 }
