@@ -6,7 +6,7 @@
 use std::path::Path;
 
 mod common;
-use common::{ok, sparkvla};
+use common::{ok, sparkvla, train_mini_args};
 
 fn collect(dir: &Path, name: &str, split: &str, kind: &str, episodes: &str) -> String {
     let out = dir.join(name).display().to_string();
@@ -63,10 +63,7 @@ fn collect_train_and_evaluate_in_the_simulator_with_resume_and_merge() {
         "train.selector.batch=4".into(),
         "train.selector.warmup=1".into(),
     ];
-    let mut args = vec!["train".to_string(), "--config".into(), "configs/mini.toml".into()];
-    for set in &sets {
-        args.extend(["--set".to_string(), set.clone()]);
-    }
+    let args = train_mini_args(&sets);
     ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
 
     // The selector with its trained planner on two conditions, one case each.
@@ -157,15 +154,18 @@ fn collect_train_and_evaluate_in_the_simulator_with_resume_and_merge() {
 
     // The stop-head baseline: the same planner and labels, the stop-head objective.
     let head = dir.path().join("head");
-    let mut args = vec!["train".to_string(), "--config".into(), "configs/mini.toml".into()];
-    for set in sets.iter().filter(|s| !s.starts_with("train.run_dir")).cloned().chain([
-        format!("train.run_dir={}", head.display()),
-        "train.phases=[\"selector\"]".into(),
-        format!("train.selector.planner={}", run.join("planner").display()),
-        "train.selector.objective=stop-head".into(),
-    ]) {
-        args.extend(["--set".to_string(), set]);
-    }
+    let head_sets: Vec<String> = sets
+        .iter()
+        .filter(|s| !s.starts_with("train.run_dir"))
+        .cloned()
+        .chain([
+            format!("train.run_dir={}", head.display()),
+            "train.phases=[\"selector\"]".into(),
+            format!("train.selector.planner={}", run.join("planner").display()),
+            "train.selector.objective=stop-head".into(),
+        ])
+        .collect();
+    let args = train_mini_args(&head_sets);
     ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
     let head_str = head.display().to_string();
     let head_eval = dir.path().join("head-eval").display().to_string();

@@ -7,7 +7,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 mod common;
-use common::{ok, sparkvla};
+use common::{ok, sparkvla, train_mini_args};
 
 /// A mixed synthetic dataset and its labels; returns the label directory.
 fn labels(dir: &Path, name: &str, seed: &str) -> String {
@@ -34,14 +34,6 @@ fn base_overrides(train: &str, validation: &str, run: &Path) -> Vec<String> {
     .collect()
 }
 
-fn with_sets(mut args: Vec<String>, sets: &[String]) -> Vec<String> {
-    for set in sets {
-        args.push("--set".into());
-        args.push(set.clone());
-    }
-    args
-}
-
 fn last_step(phase_dir: &Path) -> u64 {
     let name = std::fs::read_to_string(phase_dir.join("checkpoints/last")).unwrap();
     name.trim().trim_start_matches("step-").parse().unwrap()
@@ -59,7 +51,7 @@ fn sigint_checkpoints_and_resume_then_offline_evaluation_finish_the_run() {
         "train.checkpoint_every=100000".into(),
         "train.validate_every=0".into(),
     ]);
-    let args = with_sets(vec!["train".into(), "--config".into(), "configs/mini.toml".into()], &sets);
+    let args = train_mini_args(&sets);
     let mut child = Command::new(env!("CARGO_BIN_EXE_sparkvla"))
         .args(&args)
         .stdout(Stdio::piped())

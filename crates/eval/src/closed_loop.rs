@@ -14,7 +14,7 @@ use crate::executor::{Executor, ExecutorNoise, ScriptedExecutor};
 use crate::policy::TrainedModels;
 use crate::results::{DecisionRecord, EpisodeKey, EpisodeResult};
 use crate::rng::Rng;
-use crate::sim::Sim;
+use crate::sim::{ACTION_DIM, Observation, Sim};
 use crate::skill;
 use crate::task::{Progress, Task};
 use burn::tensor::Tensor;
@@ -153,16 +153,18 @@ pub fn run_episode(
     'subtasks: for (k, subtask) in task.subtasks.iter().enumerate() {
         let onset = steps;
         let mut perturbed = false;
-        let observation = sim.observe()?;
+        // The onset observation serves the planner and the subtask's first decision.
+        let mut fresh = Some(sim.observe()?);
+        let observation = fresh.as_ref().expect("just observed");
         let command = match (&policy.models, policy.planner) {
             (Some(models), PlannerChoice::Trained) => {
-                let (command, source) = models.plan(&observation, &task.instruction, &history)?;
+                let (command, source) = models.plan(observation, &task.instruction, &history)?;
                 sources.push(source);
                 command
             }
             (Some(models), PlannerChoice::Oracle) => {
                 let command = subtask.command();
-                sources.push(models.anchor_source(&observation, &task.instruction, &history, &command)?);
+                sources.push(models.anchor_source(observation, &task.instruction, &history, &command)?);
                 command
             }
             (None, _) => subtask.command(),
@@ -175,18 +177,15 @@ pub fn run_episode(
             if steps >= budget {
                 break 'subtasks;
             }
-            let observation = sim.observe()?;
+            let observation = match fresh.take() {
+                Some(observation) => observation,
+                None => sim.observe()?,
+            };
             let world = sim.world();
             let chunk = executor.propose(&command, &observation, &world, policy.horizon);
             let (choice, softmax) = match (&policy.baseline, &policy.models, &anchor) {
                 (Baseline::Selector, Some(models), Some(anchor)) => {
-                    // Only learned decisions are timed: a rule's cost is not a throughput.
-                    let started = Instant::now();
-                    let scores = models.scores(&observation, &command, anchor.clone(), &chunk)?;
-                    result.decision_seconds += started.elapsed().as_secs_f64();
-                    if let Some(bad) = scores.iter().find(|s| !s.is_finite()) {
-                        return Err(EvalError::Invalid(format!("the selector scored a candidate {bad}")));
-                    }
+                    let scores = timed_scores(models, &observation, &command, anchor, &chunk, &mut result)?;
                     let choice = match sparkvla_model::selector::decide(&scores, &vec![true; scores.len()]) {
                         sparkvla_model::selector::Decision::Stop => Choice::Stop,
                         sparkvla_model::selector::Decision::Prefix(n) => Choice::Prefix(n),
@@ -194,12 +193,7 @@ pub fn run_episode(
                     (choice, keep_softmax.then(|| softmax(&scores)))
                 }
                 (Baseline::FixedStopHead(n), Some(models), Some(anchor)) => {
-                    let started = Instant::now();
-                    let scores = models.scores(&observation, &command, anchor.clone(), &chunk)?;
-                    result.decision_seconds += started.elapsed().as_secs_f64();
-                    if !scores[0].is_finite() {
-                        return Err(EvalError::Invalid(format!("the stop head scored {}", scores[0])));
-                    }
+                    let scores = timed_scores(models, &observation, &command, anchor, &chunk, &mut result)?;
                     (if scores[0] > 0.0 { Choice::Stop } else { Choice::Prefix((*n).min(chunk.len())) }, None)
                 }
                 (Baseline::Selector | Baseline::FixedStopHead(_), _, _) => {
@@ -264,6 +258,25 @@ pub fn run_episode(
     result.reached = progress.reached;
     result.success = progress.success(&task.subtasks, &world);
     Ok(result)
+}
+
+/// A learned policy's scores for one decision, timed into `result` (only learned decisions
+/// are timed: a rule's cost is not a throughput); a non-finite score is an error.
+fn timed_scores(
+    models: &TrainedModels,
+    observation: &Observation,
+    command: &str,
+    anchor: &Tensor<2>,
+    chunk: &[[f32; ACTION_DIM]],
+    result: &mut EpisodeResult,
+) -> Result<Vec<f32>> {
+    let started = Instant::now();
+    let scores = models.scores(observation, command, anchor.clone(), chunk)?;
+    result.decision_seconds += started.elapsed().as_secs_f64();
+    match scores.iter().find(|s| !s.is_finite()) {
+        Some(bad) => Err(EvalError::Invalid(format!("the selector scored a candidate {bad}"))),
+        None => Ok(scores),
+    }
 }
 
 /// Dynamic observation: the scripted expert does the first subtask before the clock starts.

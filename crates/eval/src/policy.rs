@@ -4,7 +4,9 @@
 use crate::error::{EvalError, Result};
 use crate::sim::{ACTION_DIM, Observation, STATE_DIM};
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
+use sparkvla_data::Dataset;
 use sparkvla_data::keys;
+use sparkvla_data::labels::LabelManifest;
 use sparkvla_data::loader::CameraImage;
 use sparkvla_data::stats::QuantileNormalizer;
 use sparkvla_model::context::Commands;
@@ -15,7 +17,6 @@ use sparkvla_model::tokenizer::CommandTokenizer;
 use sparkvla_model::weights::load_trainable;
 use sparkvla_train::checkpoint;
 use sparkvla_train::config::{Phase, RunConfig, SelectorObjective};
-use sparkvla_train::corpus::Corpus;
 use sparkvla_train::phases::{PlannerSource, selector_structure};
 use sparkvla_train::trainer::CONFIG;
 use std::path::{Path, PathBuf};
@@ -67,14 +68,16 @@ impl TrainedModels {
                 preset.cameras
             )));
         }
-        // The normalisation the selector was trained with: its datasets' statistics.
-        let corpus = Corpus::open(&config.data.labels, &preset)?;
-        let dataset = corpus.datasets.first().ok_or_else(|| {
+        // The normalisation the selector was trained with: its first dataset's statistics
+        // (only the label manifest is read, not the label table).
+        let manifest = LabelManifest::read(&config.data.labels)?;
+        let summary = manifest.datasets.first().ok_or_else(|| {
             EvalError::Invalid(format!(
                 "{}: the training labels name no dataset",
                 config.data.labels.display()
             ))
         })?;
+        let dataset = Dataset::open(&summary.path)?;
         let stats_path = dataset.root().join(keys::STATS_PATH);
         let stats = dataset.stats().ok_or_else(|| {
             EvalError::Invalid(format!("{}: missing (normalisation statistics)", stats_path.display()))

@@ -79,6 +79,24 @@ pub struct LabelManifest {
     pub skipped: Vec<SkippedRecord>,
 }
 
+impl LabelManifest {
+    /// Reads and checks `labels.json` of the label store in `dir`, without its table.
+    pub fn read(dir: &Path) -> Result<Self> {
+        let json_path = dir.join(LABELS_JSON);
+        let text = std::fs::read_to_string(&json_path).map_err(|e| DataError::io(&json_path, e))?;
+        let manifest: LabelManifest = serde_json::from_str(&text)
+            .map_err(|source| DataError::Json { path: json_path.clone(), source })?;
+        if manifest.format != LABELS_FORMAT {
+            return Err(DataError::invalid(
+                Origin::file(&json_path).field("format"),
+                format!("label store format {} (this build reads {LABELS_FORMAT})", manifest.format),
+            ));
+        }
+        manifest.config.validate()?;
+        Ok(manifest)
+    }
+}
+
 /// A label table with its manifest.
 #[derive(Clone, Debug, PartialEq)]
 pub struct LabelSet {
@@ -162,17 +180,7 @@ impl LabelSet {
 
     /// Reads a label store written by [`Self::write`].
     pub fn read(dir: &Path) -> Result<Self> {
-        let json_path = dir.join(LABELS_JSON);
-        let text = std::fs::read_to_string(&json_path).map_err(|e| DataError::io(&json_path, e))?;
-        let manifest: LabelManifest = serde_json::from_str(&text)
-            .map_err(|source| DataError::Json { path: json_path.clone(), source })?;
-        if manifest.format != LABELS_FORMAT {
-            return Err(DataError::invalid(
-                Origin::file(&json_path).field("format"),
-                format!("label store format {} (this build reads {LABELS_FORMAT})", manifest.format),
-            ));
-        }
-        manifest.config.validate()?;
+        let manifest = LabelManifest::read(dir)?;
         let path = dir.join(LABELS_PARQUET);
         let mut table = LabelTable::default();
         for batch in read_parquet(&path, None)? {
