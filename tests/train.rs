@@ -23,6 +23,9 @@ fn base_overrides(train: &str, validation: &str, run: &Path) -> Vec<String> {
         format!("data.labels={train}"),
         format!("data.validation={validation}"),
         format!("train.run_dir={}", run.display()),
+        "train.pretrain.steps=2".into(),
+        "train.pretrain.batch=4".into(),
+        "train.pretrain.warmup=1".into(),
         "train.planner.steps=2".into(),
         "train.planner.batch=4".into(),
         "train.planner.warmup=1".into(),
@@ -81,7 +84,9 @@ fn sigint_checkpoints_and_resume_then_offline_evaluation_finish_the_run() {
     let out = ok(&["train", "--resume", &run_str, "--set", &target]);
     assert!(out.contains("run finished"), "{out}");
     assert_eq!(last_step(&run.join("selector")), stopped + 2);
-    assert!(run.join("selector/loss.svg").is_file() && run.join("planner/loss.svg").is_file());
+    for phase in ["pretrain", "planner", "selector"] {
+        assert!(run.join(phase).join("loss.svg").is_file(), "{phase} has no loss plot");
+    }
 
     let out = ok(&["eval", "offline", "--checkpoint", &run_str, "--labels", &validation, "--batch", "16"]);
     assert!(out.contains("Stop Acc."), "{out}");

@@ -78,7 +78,7 @@ impl Monitor for Bar {
 pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     if let Some(run_dir) = &args.plot {
         let mut drawn = 0;
-        for phase in [Phase::Planner, Phase::Selector] {
+        for phase in [Phase::Pretrain, Phase::Planner, Phase::Selector] {
             let dir = run_dir.join(phase.name());
             if dir.join(metrics::METRICS).is_file() {
                 println!("{}", metrics::plot_losses(&dir, phase)?.display());
@@ -117,8 +117,15 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
             .validation
             .as_ref()
             .map(|m| {
-                let keys =
-                    ["stop_accuracy", "majority_rate", "pairwise_accuracy", "command_exact_match", "loss"];
+                let keys = [
+                    "stop_accuracy",
+                    "majority_rate",
+                    "stop_margin_auc",
+                    "pairwise_accuracy",
+                    "command_exact_match",
+                    "explained",
+                    "loss",
+                ];
                 let parts: Vec<String> = keys
                     .iter()
                     .filter_map(|k| m.get(*k).and_then(|v| v.as_f64()).map(|v| format!("{k} {v:.4}")))

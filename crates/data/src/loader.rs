@@ -10,7 +10,7 @@ use crate::ids::{DatasetIndex, EpisodeIndex, SampleId};
 use crate::keys;
 use crate::labels::{DecisionSampleRef, LabelConfig, LabelSet, Priorities};
 use crate::lerobot::{Dataset, EpisodeFrames};
-use crate::stats::QuantileNormalizer;
+use crate::stats::{NormStats, QuantileNormalizer};
 use rayon::prelude::*;
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -67,8 +67,11 @@ pub struct DecisionSample {
 /// Options of [`DecisionLoader`].
 #[derive(Clone, Debug, PartialEq)]
 pub struct LoaderConfig {
-    /// Quantile-normalise state and actions with each dataset's `stats.json`. Default true.
+    /// Quantile-normalise state and actions. Default true.
     pub normalize: bool,
+    /// One normaliser for every dataset (a run's training mix); `None` uses each dataset's
+    /// own `stats.json`. Default `None`.
+    pub shared_stats: Option<NormStats>,
     /// Decode camera images (false leaves `images` empty, for label-only work). Default true.
     pub decode_images: bool,
     /// Episodes of numeric data kept in memory. Default 256.
@@ -77,7 +80,7 @@ pub struct LoaderConfig {
 
 impl Default for LoaderConfig {
     fn default() -> Self {
-        Self { normalize: true, decode_images: true, episode_cache: 256 }
+        Self { normalize: true, shared_stats: None, decode_images: true, episode_cache: 256 }
     }
 }
 
@@ -138,6 +141,9 @@ impl<'a> DecisionLoader<'a> {
             .map(|dataset| {
                 if !config.normalize {
                     return Ok(None);
+                }
+                if let Some(shared) = &config.shared_stats {
+                    return Ok(Some(Normalizers { state: shared.state(), action: shared.actions() }));
                 }
                 let path = dataset.root().join(keys::STATS_PATH);
                 let stats = dataset.stats().ok_or_else(|| DataError::MissingFile { path: path.clone() })?;

@@ -118,6 +118,87 @@ impl Stats {
     }
 }
 
+/// File name of [`NormStats`] in a training run (openpi keeps it in a checkpoint's `assets/`).
+pub const NORM_STATS: &str = "norm_stats.json";
+
+/// The state and action statistics of a whole training mix: one normaliser for every
+/// dataset a run trains on, for its held-out labels and for the closed loop, so that the
+/// same state maps to the same input everywhere (per-dataset statistics of demos and
+/// rollouts differ). Stored as openpi's `norm_stats.json`:
+/// `{"norm_stats": {"state": …, "actions": …}}`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct NormStats {
+    /// The statistics by openpi's names.
+    pub norm_stats: NormStatsEntries,
+}
+
+/// The two entries of [`NormStats`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct NormStatsEntries {
+    /// `observation.state`.
+    pub state: FeatureStats,
+    /// `action`.
+    pub actions: FeatureStats,
+}
+
+impl NormStats {
+    /// Statistics over every frame of every dataset (episodes read in parallel).
+    pub fn compute(datasets: &[crate::Dataset]) -> Result<Self> {
+        use rayon::prelude::*;
+        let (mut state, mut action) = (Vec::new(), Vec::new());
+        for dataset in datasets {
+            let frames = crate::error::collect_in_order(
+                dataset.episodes().par_iter().map(|e| dataset.read_episode(e.index)),
+            )?;
+            for f in &frames {
+                state.extend_from_slice(&f.state);
+                action.extend_from_slice(&f.action);
+            }
+        }
+        let (state_dim, action_dim) =
+            datasets.first().map(|d| (d.state_dim(), d.action_dim())).unwrap_or((1, 1));
+        if let Some(other) =
+            datasets.iter().find(|d| (d.state_dim(), d.action_dim()) != (state_dim, action_dim))
+        {
+            return Err(DataError::invalid(
+                Origin::file(other.root()),
+                format!(
+                    "state and action widths {}×{} differ from the first dataset's {state_dim}×{action_dim}",
+                    other.state_dim(),
+                    other.action_dim()
+                ),
+            ));
+        }
+        Ok(Self {
+            norm_stats: NormStatsEntries {
+                state: FeatureStats::compute(&state, state_dim),
+                actions: FeatureStats::compute(&action, action_dim),
+            },
+        })
+    }
+
+    /// Reads `norm_stats.json`.
+    pub fn read(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| DataError::io(path, e))?;
+        serde_json::from_str(&text).map_err(|source| DataError::Json { path: path.to_path_buf(), source })
+    }
+
+    /// Writes `norm_stats.json`.
+    pub fn write(&self, path: &Path) -> Result<()> {
+        crate::files::write_json(path, self)
+    }
+
+    /// The state normaliser.
+    pub fn state(&self) -> QuantileNormalizer {
+        self.norm_stats.state.quantile_normalizer()
+    }
+
+    /// The action normaliser.
+    pub fn actions(&self) -> QuantileNormalizer {
+        self.norm_stats.actions.quantile_normalizer()
+    }
+}
+
 /// Maps each dimension from `[q01, q99]` to `[-1, 1]` and back.
 #[derive(Clone, Debug, PartialEq)]
 pub struct QuantileNormalizer {

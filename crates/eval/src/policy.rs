@@ -4,11 +4,8 @@
 use crate::error::{EvalError, Result};
 use crate::sim::{ACTION_DIM, Observation, STATE_DIM};
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
-use sparkvla_data::Dataset;
-use sparkvla_data::keys;
-use sparkvla_data::labels::LabelManifest;
 use sparkvla_data::loader::CameraImage;
-use sparkvla_data::stats::QuantileNormalizer;
+use sparkvla_data::stats::{NORM_STATS, NormStats, QuantileNormalizer};
 use sparkvla_model::context::Commands;
 use sparkvla_model::planner::Planner;
 use sparkvla_model::preset::ModelPreset;
@@ -68,22 +65,9 @@ impl TrainedModels {
                 preset.cameras
             )));
         }
-        // The normalisation the selector was trained with: its first dataset's statistics
-        // (only the label manifest is read, not the label table).
-        let manifest = LabelManifest::read(&config.data.labels)?;
-        let summary = manifest.datasets.first().ok_or_else(|| {
-            EvalError::Invalid(format!(
-                "{}: the training labels name no dataset",
-                config.data.labels.display()
-            ))
-        })?;
-        let dataset = Dataset::open(&summary.path)?;
-        let stats_path = dataset.root().join(keys::STATS_PATH);
-        let stats = dataset.stats().ok_or_else(|| {
-            EvalError::Invalid(format!("{}: missing (normalisation statistics)", stats_path.display()))
-        })?;
-        let state_norm = stats.feature(keys::OBS_STATE, &stats_path)?.quantile_normalizer();
-        let action_norm = stats.feature(keys::ACTION, &stats_path)?.quantile_normalizer();
+        // The normaliser the run trained with: its whole training mix's statistics.
+        let stats = NormStats::read(&run.join(NORM_STATS))?;
+        let (state_norm, action_norm) = (stats.state(), stats.actions());
         let planner = source.load(&preset, device)?;
         let mut selector = selector_structure(&config, &planner, device);
         load_trainable(&mut selector, &dir.join(checkpoint::WEIGHTS))?;

@@ -18,6 +18,7 @@ pub mod error;
 pub mod layers;
 pub mod planner;
 pub mod preset;
+pub mod pretrain;
 pub mod pruning;
 pub mod scorer;
 pub mod selector;

@@ -80,12 +80,58 @@ impl PruningConfig {
             k_proj: LinearConfig::new(self.d_vision, w).init(device),
             v_proj: LinearConfig::new(self.d_vision, w).init(device),
             out_proj: LinearConfig::new(w, w).init(device),
-            coord_mlp: GeluMlpConfig::new(self.queries * w, w, 2 * self.tokens).init(device),
+            coord_mlp: lattice_start(
+                GeluMlpConfig::new(self.queries * w, w, 2 * self.tokens).init(device),
+                self.tokens,
+            ),
             w_v: LinearConfig::new(self.d_vision, self.d_model).init(device),
             num_heads: self.num_heads,
             grid_side: self.grid_side,
         }
     }
+}
+
+/// How far the coordinate head's output weights are scaled down at initialisation: the
+/// summary still moves the points, but they start on their lattice cells.
+const COORDINATE_START_SCALE: f32 = 0.1;
+
+/// The `K` points of the smallest square lattice that holds them, row by row, each at
+/// the centre of its cell: `(x, y)` in `(0, 1)²`.
+pub fn lattice(points: usize) -> Vec<[f32; 2]> {
+    let side = (1..).find(|s| s * s >= points).expect("a side exists");
+    (0..points)
+        .map(|i| {
+            let (row, column) = (i / side, i % side);
+            [(column as f32 + 0.5) / side as f32, (row as f32 + 0.5) / side as f32]
+        })
+        .collect()
+}
+
+/// Starts `MLP_coord` on a lattice over the whole grid: its bias is the logit of the
+/// lattice and its weights are scaled down. With burn's default initialisation every
+/// point starts in `[0.47, 0.53]²`, all `K` samples blend the centre cells, and the
+/// coordinate rate moves them little in a short schedule, while the objects and places
+/// a command names are anywhere in the frame.
+fn lattice_start(mut mlp: GeluMlp, points: usize) -> GeluMlp {
+    let device = mlp.fc2.weight.device();
+    let logits: Vec<f32> = lattice(points).into_iter().flatten().map(|p| (p / (1.0 - p)).ln()).collect();
+    let bias = Tensor::<1>::from_data(burn::tensor::TensorData::new(logits, [2 * points]), &device);
+    // Fresh leaves: a scaled copy that stayed in the graph would be consumed by the first
+    // backward pass.
+    let weight = mlp.fc2.weight.val();
+    let shape = weight.dims();
+    let scaled: Vec<f32> = weight
+        .into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .expect("f32 weights")
+        .into_iter()
+        .map(|w| w * COORDINATE_START_SCALE)
+        .collect();
+    let weight = Tensor::<2>::from_data(burn::tensor::TensorData::new(scaled, shape), &device);
+    mlp.fc2.weight = Param::from_tensor(weight);
+    mlp.fc2.bias = Some(Param::from_tensor(bias));
+    mlp
 }
 
 /// Pruned tokens and where they were sampled.
@@ -218,6 +264,50 @@ mod tests {
             );
         }
         assert!(analytic.iter().any(|g| g.abs() > 1e-3), "gradient must not vanish");
+    }
+
+    #[test]
+    fn fresh_coordinates_cover_the_grid() {
+        let device = device();
+        let pruning = PruningConfig::new(8, 6, 10, 3)
+            .with_tokens(8)
+            .with_queries(2)
+            .with_width(8)
+            .with_num_heads(2)
+            .init(&device);
+        let coords = pruning.coordinates(random([3, 8], 31, &device), random([3, 2, 9, 6], 32, &device));
+        let coords = coords.into_data().try_to_vec::<f32>().unwrap();
+        let (mut low, mut high) = ([1.0f32; 2], [0.0f32; 2]);
+        for point in coords.chunks(2) {
+            for axis in 0..2 {
+                low[axis] = low[axis].min(point[axis]);
+                high[axis] = high[axis].max(point[axis]);
+            }
+        }
+        // A 3×3 lattice puts its outer cells' centres at 1/6 and 5/6.
+        for axis in 0..2 {
+            assert!(
+                low[axis] < 0.25 && high[axis] > 0.75,
+                "axis {axis} spans only [{}, {}]",
+                low[axis],
+                high[axis]
+            );
+        }
+        assert_eq!(lattice(8)[7], [0.5, 5.0 / 6.0]);
+    }
+
+    /// The lattice start must leave leaf parameters: two optimisation steps' worth of
+    /// backward passes on one module.
+    #[test]
+    fn the_coordinate_head_takes_repeated_backward_passes() {
+        let device = device();
+        let pruning = module(&device);
+        for seed in 0..2 {
+            let out =
+                pruning.forward(random([2, 8], 40 + seed, &device), random([2, 2, 9, 6], 50 + seed, &device));
+            let grads = out.tokens.sum().backward();
+            assert!(pruning.coord_mlp.fc2.weight.grad(&grads).is_some(), "pass {seed}");
+        }
     }
 
     #[test]

@@ -43,6 +43,9 @@ pub struct DataConfig {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Phase {
+    /// Action-chunk regression through the planner's vision tower and backbone (the
+    /// mini stand-in for VLA pretraining); the planner phase starts from it.
+    Pretrain,
     /// Next-token cross-entropy on the subtask command.
     Planner,
     /// The stop-aware ranking loss, on top of a frozen planner.
@@ -53,6 +56,7 @@ impl Phase {
     /// The phase's name, also its directory in the run.
     pub fn name(self) -> &'static str {
         match self {
+            Self::Pretrain => "pretrain",
             Self::Planner => "planner",
             Self::Selector => "selector",
         }
@@ -96,6 +100,8 @@ pub struct TrainConfig {
     pub validate_every: u64,
     /// Held-out samples used by each validation (spread evenly over the labels).
     pub validation_samples: usize,
+    /// The pretraining phase.
+    pub pretrain: PretrainPhase,
     /// The planner phase.
     pub planner: PlannerPhase,
     /// The selector phase.
@@ -139,6 +145,19 @@ pub enum PlannerMode {
     Full,
     /// LoRA adapters on the decoder's projections (`model.lora`); the rest frozen.
     Lora,
+}
+
+/// `[train.pretrain]`: the planner's vision tower, projector and backbone regress the
+/// next actions of the current command's recorded chunk from `[images; state; c_k]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PretrainPhase {
+    /// Optimisation.
+    #[serde(flatten)]
+    pub optimization: Optimization,
+    /// Peak learning rate.
+    pub lr: f64,
+    /// Actions predicted from each observation (at most `model.horizon`).
+    pub actions: usize,
 }
 
 /// `[train.planner]`.
@@ -283,6 +302,7 @@ impl RunConfig {
     /// Optimisation settings of `phase`.
     pub fn optimization(&self, phase: Phase) -> &Optimization {
         match phase {
+            Phase::Pretrain => &self.train.pretrain.optimization,
             Phase::Planner => &self.train.planner.optimization,
             Phase::Selector => &self.train.selector.optimization,
         }
@@ -316,6 +336,7 @@ impl RunConfig {
                 checkpoint_every: 1,
                 validate_every: 1,
                 validation_samples: 1,
+                pretrain: PretrainPhase { optimization: optimization.clone(), lr: 1e-3, actions: 1 },
                 planner: PlannerPhase {
                     optimization: optimization.clone(),
                     lr: 1e-4,
@@ -340,14 +361,19 @@ impl RunConfig {
             |field: &str, message: String| Err(TrainError::config(path, format!("`{field}` {message}")));
         let train = &self.train;
         if train.phases.is_empty() {
-            return invalid("train.phases", "names no phase (expected planner and/or selector)".into());
-        }
-        let allowed: [&[Phase]; 3] =
-            [&[Phase::Planner], &[Phase::Selector], &[Phase::Planner, Phase::Selector]];
-        if !allowed.contains(&train.phases.as_slice()) {
             return invalid(
                 "train.phases",
-                "must be [\"planner\"], [\"selector\"] or [\"planner\", \"selector\"]".into(),
+                "names no phase (expected pretrain, planner and/or selector)".into(),
+            );
+        }
+        // Consecutive phases of pretrain → planner → selector: each starts from the one before.
+        let order = [Phase::Pretrain, Phase::Planner, Phase::Selector];
+        let contiguous = order.windows(train.phases.len()).any(|w| w == train.phases.as_slice());
+        if !contiguous {
+            return invalid(
+                "train.phases",
+                "must be consecutive phases of [\"pretrain\", \"planner\", \"selector\"] in that order"
+                    .into(),
             );
         }
         if train.precision == Precision::Bf16 {
@@ -406,6 +432,16 @@ impl RunConfig {
                 invalid(field, format!("{value} must be positive"))
             }
         };
+        if train.phases.contains(&Phase::Pretrain) {
+            positive("train.pretrain.lr", train.pretrain.lr)?;
+            let actions = train.pretrain.actions;
+            if actions == 0 || actions > self.model.horizon {
+                return invalid(
+                    "train.pretrain.actions",
+                    format!("{actions} is outside 1..={} (model.horizon)", self.model.horizon),
+                );
+            }
+        }
         if train.phases.contains(&Phase::Planner) {
             positive("train.planner.lr", train.planner.lr)?;
             if train.planner.mode == PlannerMode::Lora && self.model.lora.rank == 0 {
@@ -577,9 +613,20 @@ mod tests {
             ("train.precision=bf16", "train.precision"),
             ("train.devices=[\"flex\", \"flex\"]", "train.devices"),
             ("train.planner.warmup=100000", "train.planner.warmup"),
+            ("train.phases=[\"pretrain\", \"selector\"]", "train.phases"),
+            ("train.pretrain.actions=0", "train.pretrain.actions"),
+            ("train.pretrain.actions=51", "train.pretrain.actions"),
         ] {
             let message = load(&[set]).unwrap_err().to_string();
             assert!(message.contains(field), "{set}: {message}");
+        }
+    }
+
+    #[test]
+    fn consecutive_phases_are_accepted() {
+        for phases in ["[\"pretrain\"]", "[\"pretrain\", \"planner\"]", "[\"planner\"]"] {
+            let config = load(&[&format!("train.phases={phases}")]).unwrap();
+            assert!(!config.train.phases.is_empty(), "{phases}");
         }
     }
 

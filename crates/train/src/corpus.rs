@@ -7,6 +7,7 @@ use sparkvla_data::Dataset;
 use sparkvla_data::SampleId;
 use sparkvla_data::labels::{LabelSet, Priorities};
 use sparkvla_data::loader::{DecisionLoader, DecisionSample, LoaderConfig};
+use sparkvla_data::stats::NormStats;
 use sparkvla_model::ModelPreset;
 
 use crate::error::{Result, TrainError};
@@ -20,6 +21,9 @@ pub struct Corpus {
     pub labels: LabelSet,
     /// Datasets by `dataset_index`.
     pub datasets: Vec<Dataset>,
+    /// The run's normaliser (its training mix's statistics); `None` normalises each
+    /// dataset with its own `stats.json`.
+    pub stats: Option<NormStats>,
 }
 
 impl Corpus {
@@ -78,7 +82,7 @@ impl Corpus {
         if labels.table.is_empty() {
             return Err(TrainError::config(dir, "holds no decision samples"));
         }
-        Ok(Self { dir: dir.to_owned(), labels, datasets })
+        Ok(Self { dir: dir.to_owned(), labels, datasets, stats: None })
     }
 
     /// A loader over the corpus.
@@ -86,8 +90,13 @@ impl Corpus {
         Ok(DecisionLoader::new(
             &self.datasets,
             &self.labels,
-            LoaderConfig { episode_cache, ..LoaderConfig::default() },
+            LoaderConfig { episode_cache, shared_stats: self.stats.clone(), ..LoaderConfig::default() },
         )?)
+    }
+
+    /// The same corpus normalised with `stats`.
+    pub fn with_stats(self, stats: NormStats) -> Self {
+        Self { stats: Some(stats), ..self }
     }
 
     /// `count` sample ids spread evenly over the table (all of them when fewer).

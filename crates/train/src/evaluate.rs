@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 
 use burn::tensor::Device;
 use serde::Serialize;
+use sparkvla_data::stats::{NORM_STATS, NormStats};
 use sparkvla_model::weights::load_trainable;
 
 use crate::checkpoint;
@@ -73,7 +74,8 @@ pub fn evaluate_offline(
         .clone()
         .ok_or_else(|| TrainError::checkpoint(&dir, "names no planner (trainer.json: planner_weights)"))?;
     let planner_source = PlannerSource::resolve(&planner_dir)?;
-    let corpus = Corpus::open(labels, &config.model)?;
+    // Held-out labels are normalised as the run's training mix was.
+    let corpus = Corpus::open(labels, &config.model)?.with_stats(NormStats::read(&run.join(NORM_STATS))?);
     let planner = planner_source.load(&config.model, device)?;
     let anchors = AnchorSources::compute(
         &planner,

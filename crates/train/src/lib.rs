@@ -22,6 +22,7 @@ pub mod offline;
 pub mod optim;
 pub mod phases;
 pub mod plot;
+pub mod pretrain;
 pub mod trainer;
 
 pub use config::{Phase, RunConfig};

@@ -1,6 +1,9 @@
 //! Offline metrics of the selector on held-out labels (DESIGN §7): stop accuracy,
 //! precision, recall and F1, pairwise ranking accuracy, covering rate, overshoot
-//! and the histogram of chosen candidates.
+//! and the histogram of chosen candidates, with two threshold-free views of the stop
+//! decision: how well `s_0 − max s_n` (what the argmax compares) and `s_0 − logsumexp s_n`
+//! (what the stop loss trains) separate `y_stop`, and the best accuracy a constant offset
+//! on `s_0` would reach.
 
 use serde::{Deserialize, Serialize};
 use sparkvla_data::labels::Priorities;
@@ -22,6 +25,10 @@ pub struct OfflineAccumulator {
     covering: u64,
     overshoot: u64,
     histogram: Vec<u64>,
+    /// Per sample: `s_0 − max s_n`, `s_0 − logsumexp s_n` over valid prefixes, `y_stop`.
+    margins: Vec<(f32, f32, bool)>,
+    /// Samples with no valid prefix (STOP is the only choice) whose `y_stop` is 1.
+    forced_right: u64,
 }
 
 /// The offline metrics of a label set.
@@ -49,6 +56,13 @@ pub struct OfflineMetrics {
     pub covering_rate: f64,
     /// Of the covering decisions, the mean of `n − n*`: actions past the boundary.
     pub mean_overshoot: f64,
+    /// ROC AUC of `s_0 − max_n s_n` (valid prefixes) against `y_stop`: 0.5 is chance.
+    pub stop_margin_auc: f64,
+    /// ROC AUC of `s_0 − logsumexp_n s_n`, the quantity the stop loss trains.
+    pub stop_logit_auc: f64,
+    /// Stop accuracy with the best constant added to `s_0` (an upper bound for a
+    /// recalibrated STOP score; reported, never applied).
+    pub best_offset_stop_accuracy: f64,
     /// Chosen candidates: index 0 is STOP, index `n` prefix `n`.
     pub prefix_histogram: Vec<u64>,
 }
@@ -70,6 +84,8 @@ impl OfflineAccumulator {
             covering: 0,
             overshoot: 0,
             histogram: vec![0; horizon + 1],
+            margins: Vec::new(),
+            forced_right: 0,
         }
     }
 
@@ -84,6 +100,15 @@ impl OfflineAccumulator {
         self.samples += 1;
         self.histogram[chosen] += 1;
         let y = labels.targets.y_stop;
+        let prefixes: Vec<f32> =
+            scores.iter().zip(&labels.valid).skip(1).filter(|(_, ok)| **ok).map(|(s, _)| *s).collect();
+        if !prefixes.is_empty() {
+            let max = prefixes.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let lse = max + prefixes.iter().map(|s| (s - max).exp()).sum::<f32>().ln();
+            self.margins.push((scores[0] - max, scores[0] - lse, y));
+        } else {
+            self.forced_right += u64::from(y);
+        }
         let stopped = chosen == 0;
         self.stop_positive += u64::from(y);
         self.correct += u64::from(stopped == y);
@@ -127,9 +152,52 @@ impl OfflineAccumulator {
             before_boundary: self.before_boundary,
             covering_rate: ratio(self.covering, self.before_boundary),
             mean_overshoot: ratio(self.overshoot, self.covering),
+            stop_margin_auc: auc(self.margins.iter().map(|m| (m.0, m.2))),
+            stop_logit_auc: auc(self.margins.iter().map(|m| (m.1, m.2))),
+            best_offset_stop_accuracy: self.best_offset_accuracy(),
             prefix_histogram: self.histogram.clone(),
         }
     }
+
+    /// The best stop accuracy over every threshold on `s_0 − max s_n`; samples with no
+    /// valid prefix always stop.
+    fn best_offset_accuracy(&self) -> f64 {
+        if self.samples == 0 {
+            return 0.0;
+        }
+        let mut sorted = self.margins.clone();
+        sorted.sort_by(|a, b| b.0.total_cmp(&a.0));
+        // Threshold below the i-th largest margin: the first i samples stop.
+        let negatives = sorted.iter().filter(|m| !m.2).count() as u64;
+        let (mut right, mut best) = (negatives, negatives);
+        for (i, m) in sorted.iter().enumerate() {
+            right = if m.2 { right + 1 } else { right - 1 };
+            if sorted.get(i + 1).is_none_or(|next| next.0 != m.0) {
+                best = best.max(right);
+            }
+        }
+        (best + self.forced_right) as f64 / self.samples as f64
+    }
+}
+
+/// ROC AUC of `score` for the positive class (Mann–Whitney, ties count half); 0.5
+/// when a class is empty.
+pub fn auc(pairs: impl Iterator<Item = (f32, bool)>) -> f64 {
+    let mut pairs: Vec<(f32, bool)> = pairs.collect();
+    pairs.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let positives = pairs.iter().filter(|p| p.1).count() as f64;
+    let negatives = pairs.len() as f64 - positives;
+    if positives == 0.0 || negatives == 0.0 {
+        return 0.5;
+    }
+    let (mut rank_sum, mut i) = (0.0f64, 0usize);
+    while i < pairs.len() {
+        let j = (i..pairs.len()).find(|&j| pairs[j].0 != pairs[i].0).unwrap_or(pairs.len());
+        let mean_rank = (i + 1 + j) as f64 / 2.0;
+        rank_sum += mean_rank * pairs[i..j].iter().filter(|p| p.1).count() as f64;
+        i = j;
+    }
+    (rank_sum - positives * (positives + 1.0) / 2.0) / (positives * negatives)
 }
 
 impl OfflineMetrics {
@@ -148,6 +216,9 @@ impl OfflineMetrics {
             ("covering rate (n ≥ n* before the boundary)", pct(self.covering_rate)),
             ("samples before an in-chunk boundary", self.before_boundary.to_string()),
             ("mean overshoot n − n* (covering decisions)", format!("{:.2} actions", self.mean_overshoot)),
+            ("AUC of s_0 − max s_n for y_stop", format!("{:.3}", self.stop_margin_auc)),
+            ("AUC of s_0 − logsumexp s_n for y_stop", format!("{:.3}", self.stop_logit_auc)),
+            ("Stop Acc. at the best offset on s_0 (diagnostic)", pct(self.best_offset_stop_accuracy)),
         ];
         let mut text = String::from("| metric | value |\n|---|---|\n");
         for (name, value) in rows {
@@ -185,6 +256,29 @@ mod tests {
         assert_eq!(m.mean_overshoot, 1.0);
         assert_eq!(m.prefix_histogram, vec![2, 0, 0, 1, 0]);
         assert!((m.majority_rate - 2.0 / 3.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn auc_counts_ordered_pairs_and_half_the_ties() {
+        assert_eq!(auc([(0.1, false), (0.9, true)].into_iter()), 1.0);
+        assert_eq!(auc([(0.9, false), (0.1, true)].into_iter()), 0.0);
+        assert_eq!(auc([(0.5, false), (0.5, true)].into_iter()), 0.5);
+        assert_eq!(auc([(0.1, false), (0.3, true), (0.2, false), (0.4, false)].into_iter()), 2.0 / 3.0);
+        assert_eq!(auc([(0.1, true)].into_iter()), 0.5);
+    }
+
+    #[test]
+    fn a_stop_score_offset_from_the_right_one_is_found_by_the_diagnostic() {
+        // Every decision stops (s_0 = 5), but s_0 − max s_n still orders the samples:
+        // past the boundary the prefixes score lower.
+        let mut acc = OfflineAccumulator::new(4);
+        acc.add(&[5.0, 4.0, 4.0, 4.0, 4.0], &labels(13, 12));
+        acc.add(&[5.0, 1.0, 1.0, 1.0, 1.0], &labels(14, 12));
+        acc.add(&[5.0, 4.5, 4.5, 4.5, 4.5], &labels(10, 12));
+        let m = acc.finish();
+        assert!((m.stop_accuracy - 2.0 / 3.0).abs() < 1e-12);
+        assert_eq!(m.stop_margin_auc, 1.0);
+        assert_eq!(m.best_offset_stop_accuracy, 1.0);
     }
 
     #[test]

@@ -1,5 +1,6 @@
-//! The two phases: the planner's next-token cross-entropy on subtask commands, and
-//! the selector's stop-aware ranking loss on top of the frozen planner.
+//! The planner's next-token cross-entropy on subtask commands, and the selector's
+//! stop-aware ranking loss on top of the frozen planner (the pretraining phase before
+//! them is [`crate::pretrain`]).
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -101,11 +102,17 @@ impl PhaseModel for PlannerPhaseModel<'_> {
     type Model = Planner;
 
     fn initial(&self, device: &Device) -> Result<Planner> {
-        let mut planner = self.planner.init(device);
         let init = &self.config.train.planner.init;
-        if init != "scratch" {
-            load_planner(&mut planner, Path::new(init))?;
-        }
+        let planner = if self.config.train.phases.contains(&Phase::Pretrain) {
+            // `init` already started the pretraining phase.
+            crate::pretrain::pretrained_planner(self.config, device)?
+        } else {
+            let mut planner = self.planner.init(device);
+            if init != "scratch" {
+                load_planner(&mut planner, Path::new(init))?;
+            }
+            planner
+        };
         let planner = match self.config.train.planner.mode {
             PlannerMode::Full => planner,
             PlannerMode::Lora => planner.with_lora(&self.config.model.lora),
@@ -522,7 +529,8 @@ impl PhaseModel for SelectorPhaseModel<'_> {
     }
 }
 
-fn describe<M: Module>(model: &M, config: &RunConfig) -> String {
+/// A one-line size summary of a phase's model.
+pub(crate) fn describe<M: Module>(model: &M, config: &RunConfig) -> String {
     struct Count(usize, usize);
     impl burn::module::ModuleVisitor for Count {
         fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {

@@ -22,6 +22,7 @@ use burn::tensor::{Device, Tensor};
 use serde::Serialize;
 use sparkvla_data::loader::{DecisionLoader, DecisionSample};
 use sparkvla_data::sampler::{MixedSampler, SamplerConfig};
+use sparkvla_data::stats::{NORM_STATS, NormStats};
 use sparkvla_model::tokenizer::CommandTokenizer;
 
 use crate::checkpoint::{self, TrainerState};
@@ -31,6 +32,7 @@ use crate::error::{Result, TrainError};
 use crate::metrics::{self, MetricsLog, Record, StepRecord, ValidationRecord};
 use crate::optim::{adamw, add_grads, clip_global_norm, schedule_factor};
 use crate::phases::{PlannerPhaseModel, SelectorPhaseModel};
+use crate::pretrain::PretrainPhaseModel;
 
 /// The resolved configuration in a run directory.
 pub const CONFIG: &str = "config.toml";
@@ -97,9 +99,11 @@ pub fn train(config: &RunConfig, monitor: &dyn Monitor, stop: &AtomicBool) -> Re
     }
     // Without a config.toml nothing of a run is there; a tokenizer left by an earlier
     // start that failed its checks is not this run's.
-    let stale = config.train.run_dir.join(TOKENIZER);
-    if stale.is_file() {
-        std::fs::remove_file(&stale).map_err(|e| TrainError::io(&stale, e))?;
+    for name in [TOKENIZER, NORM_STATS] {
+        let stale = config.train.run_dir.join(name);
+        if stale.is_file() {
+            std::fs::remove_file(&stale).map_err(|e| TrainError::io(&stale, e))?;
+        }
     }
     run(config, true, monitor, stop)
 }
@@ -148,6 +152,9 @@ fn run(
     let run_dir = &config.train.run_dir;
     std::fs::create_dir_all(run_dir).map_err(|e| TrainError::io(run_dir, e))?;
     let tokenizer = run_tokenizer(config, &corpus, validation.as_ref())?;
+    let stats = run_stats(config, &corpus)?;
+    let corpus = corpus.with_stats(stats.clone());
+    let validation = validation.map(|v| v.with_stats(stats));
     if save_config {
         let saved = run_dir.join(CONFIG);
         std::fs::write(&saved, config.to_toml()).map_err(|e| TrainError::io(&saved, e))?;
@@ -166,6 +173,7 @@ fn run(
             stop,
         };
         let summary = match phase {
+            Phase::Pretrain => context.run(PretrainPhaseModel::prepare(&context)?)?,
             Phase::Planner => context.run(PlannerPhaseModel::prepare(&context)?)?,
             Phase::Selector => context.run(SelectorPhaseModel::prepare(&context)?)?,
         };
@@ -185,14 +193,15 @@ fn run(
 fn preflight(config: &RunConfig) -> Result<()> {
     let phases = &config.train.phases;
     let init = &config.train.planner.init;
-    if phases.contains(&Phase::Planner) && init != "scratch" && !Path::new(init).is_file() {
+    let starts_planner = phases.contains(&Phase::Pretrain) || phases.contains(&Phase::Planner);
+    if starts_planner && init != "scratch" && !Path::new(init).is_file() {
         return Err(TrainError::config(
             "train.planner.init",
             format!("{init} is neither `scratch` nor a safetensors file"),
         ));
     }
     let tokenizer = &config.train.planner.tokenizer;
-    if phases.contains(&Phase::Planner) && tokenizer != "word-level" && !Path::new(tokenizer).is_file() {
+    if starts_planner && tokenizer != "word-level" && !Path::new(tokenizer).is_file() {
         return Err(TrainError::config(
             "train.planner.tokenizer",
             format!("{tokenizer} is neither `word-level` nor a tokenizer.json"),
@@ -239,6 +248,19 @@ fn run_tokenizer(
         tokenizer.save(&path)?;
         Ok(tokenizer)
     }
+}
+
+/// The run's normaliser: the statistics of every dataset of the training labels together,
+/// computed on first use and saved in the run directory, read back after (a resumed run
+/// normalises as it started, whatever was added to the datasets since).
+fn run_stats(config: &RunConfig, corpus: &Corpus) -> Result<NormStats> {
+    let path = config.train.run_dir.join(NORM_STATS);
+    if path.is_file() {
+        return Ok(NormStats::read(&path)?);
+    }
+    let stats = NormStats::compute(&corpus.datasets)?;
+    stats.write(&path)?;
+    Ok(stats)
 }
 
 /// A tokenizer whose ids the backbone's embedding cannot hold is refused.

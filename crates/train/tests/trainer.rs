@@ -33,6 +33,9 @@ fn config(labels: &Path, run_dir: &Path, extra: &[&str]) -> RunConfig {
         format!("data.labels={}", labels.display()),
         format!("data.validation={}", labels.display()),
         format!("train.run_dir={}", run_dir.display()),
+        "train.pretrain.steps=4".into(),
+        "train.pretrain.batch=4".into(),
+        "train.pretrain.warmup=1".into(),
         "train.planner.steps=4".into(),
         "train.planner.batch=4".into(),
         "train.planner.warmup=1".into(),
@@ -116,22 +119,24 @@ fn interrupted_and_resumed_runs_match_a_straight_run_bit_for_bit() {
     let straight = root.path().join("straight");
     let summary = train(&config(&labels, &straight, &[]), &StopAfter::new(&[])).unwrap();
     assert!(!summary.interrupted());
-    assert_eq!(summary.phases.len(), 2);
+    assert_eq!(summary.phases.len(), 3);
 
-    // Stopped after planner step 2, then after selector step 2 (mid-way through its
-    // accumulation-sized batches), and resumed each time.
+    // Stopped after pretraining step 2, then after planner step 2, then after selector
+    // step 2 (mid-way through its accumulation-sized batches), and resumed each time.
     let pieces = root.path().join("pieces");
-    let first = train(&config(&labels, &pieces, &[]), &StopAfter::new(&[(Phase::Planner, 2)])).unwrap();
+    let first = train(&config(&labels, &pieces, &[]), &StopAfter::new(&[(Phase::Pretrain, 2)])).unwrap();
     assert!(first.interrupted());
     assert_eq!(first.phases[0].step, 2);
-    let second = resume(&pieces, &StopAfter::new(&[(Phase::Selector, 2)])).unwrap();
-    assert!(second.interrupted());
+    for phase in [Phase::Planner, Phase::Selector] {
+        let next = resume(&pieces, &StopAfter::new(&[(phase, 2)])).unwrap();
+        assert!(next.interrupted());
+    }
     let monitor = StopAfter::new(&[]);
     let third = resume(&pieces, &monitor).unwrap();
     assert!(!third.interrupted());
     assert_eq!(*monitor.seen.lock().unwrap(), vec![(Phase::Selector, 3), (Phase::Selector, 4)]);
 
-    for phase in ["planner", "selector"] {
+    for phase in ["pretrain", "planner", "selector"] {
         let (a, b) = (straight.join(phase), pieces.join(phase));
         assert_eq!(losses(&a), losses(&b), "{phase} losses differ");
         assert_eq!(losses(&a).len(), 4);
@@ -196,7 +201,12 @@ fn a_lora_planner_phase_saves_its_adapters_and_feeds_the_selector_phase() {
     let root = tempfile::tempdir().unwrap();
     let labels = fixture(root.path(), 50);
     let run = root.path().join("run");
-    let overrides = ["train.planner.mode=lora", "train.planner.steps=2", "train.selector.steps=2"];
+    let overrides = [
+        "train.phases=[\"planner\", \"selector\"]",
+        "train.planner.mode=lora",
+        "train.planner.steps=2",
+        "train.selector.steps=2",
+    ];
     let summary = train(&config(&labels, &run, &overrides), &StopAfter::new(&[])).unwrap();
     assert_eq!(summary.phases.len(), 2);
     let planner = checkpoint::last(&run.join("planner")).unwrap().unwrap();
@@ -213,4 +223,47 @@ fn a_lora_planner_phase_saves_its_adapters_and_feeds_the_selector_phase() {
         checkpoint::read_state(&selector).unwrap().planner_weights.as_deref(),
         Some(planner.as_path())
     );
+}
+
+/// f32 values of a safetensors file by name.
+fn floats(file: &[u8]) -> std::collections::BTreeMap<String, Vec<f32>> {
+    tensors(file)
+        .into_iter()
+        .map(|(name, (_, _, data))| {
+            (name, data.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect())
+        })
+        .collect()
+}
+
+#[test]
+fn the_planner_phase_starts_from_the_pretrained_weights() {
+    let root = tempfile::tempdir().unwrap();
+    let labels = fixture(root.path(), 50);
+    let run = root.path().join("run");
+    // A learning rate too small to move anything: the planner ends where it started.
+    let overrides =
+        ["train.phases=[\"pretrain\", \"planner\"]", "train.planner.steps=1", "train.planner.lr=1e-20"];
+    let summary = train(&config(&labels, &run, &overrides), &StopAfter::new(&[])).unwrap();
+    assert_eq!(summary.phases.len(), 2);
+    let last = |phase: &str| checkpoint::last(&run.join(phase)).unwrap().unwrap().join(checkpoint::WEIGHTS);
+    let pretrained = floats(&bytes(last("pretrain")));
+    let planner = floats(&bytes(last("planner")));
+    assert!(pretrained.keys().any(|k| k.starts_with("action_head.")), "the pretraining head is saved");
+    let mut compared = 0;
+    for (name, values) in &planner {
+        let from =
+            pretrained.get(&format!("planner.{name}")).unwrap_or_else(|| panic!("{name} not pretrained"));
+        let worst = values.iter().zip(from).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        assert!(worst < 1e-6, "{name} differs from its pretrained value by {worst}");
+        compared += 1;
+    }
+    assert!(compared > 10, "only {compared} tensors compared");
+    // And pretraining moved them away from a fresh start (seeded, so a second run starts alike).
+    let fresh = root.path().join("fresh");
+    let fresh_overrides = ["train.phases=[\"planner\"]", "train.planner.steps=1", "train.planner.lr=1e-20"];
+    train(&config(&labels, &fresh, &fresh_overrides), &StopAfter::new(&[])).unwrap();
+    let fresh =
+        floats(&bytes(checkpoint::last(&fresh.join("planner")).unwrap().unwrap().join(checkpoint::WEIGHTS)));
+    let patch = "vision_tower.embeddings.patch_embedding.weight";
+    assert_ne!(fresh[patch], planner[patch], "pretraining changed the vision tower");
 }
