@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # The whole mini pipeline on a fresh machine: MuJoCo set-up → collect demonstrations and
-# rollouts in the robocerebra-mini suite → priority labels → train the mini planner and
-# selector, and the stop-head baseline on the same planner → closed-loop evaluation on all
-# six conditions, with the baselines on the same held-out cases → one report. Everything lands in runs/quickstart (override with RUN=DIR;
+# rollouts in the robocerebra-mini suite → priority labels → pretrain, then train the mini
+# planner and selector, and the stop-head baseline on the same planner → closed-loop
+# evaluation on all six conditions (the selector with its trained planner and with the
+# oracle's commands), with the baselines on the same held-out cases → one report. Everything lands in runs/quickstart (override with RUN=DIR;
 # CASES=N sets the held-out cases per condition).
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
@@ -24,7 +25,7 @@ elapsed "collecting"
 "$bin" collect --split val --kind rollout --episodes 8 --out "$run/rollouts-val"
 "$bin" labels build --dataset "$run/demos" --dataset "$run/rollouts" --out "$run/labels" --config configs/labels.toml
 "$bin" labels build --dataset "$run/demos-val" --dataset "$run/rollouts-val" --out "$run/labels-val" --config configs/labels.toml
-elapsed "training the planner and the selector"
+elapsed "pretraining, then training the planner and the selector"
 "$bin" train --config configs/mini.toml --set data.labels="$run/labels" --set data.validation="$run/labels-val" \
     --set train.run_dir="$run/train"
 "$bin" eval offline --checkpoint "$run/train" --labels "$run/labels-val" --out "$run/eval/offline"
@@ -34,7 +35,9 @@ elapsed "training the stop-head baseline on the same planner, labels and budget"
     --set train.selector.planner="$run/train/planner" --set train.selector.objective=stop-head
 elapsed "closed-loop evaluation"
 "$bin" eval sim --checkpoint "$run/train" --conditions all --cases "$cases" --out "$run/eval/selector"
-inputs=("$run/eval/selector")
+"$bin" eval sim --checkpoint "$run/train" --planner oracle --conditions all --cases "$cases" \
+    --out "$run/eval/selector-oracle-planner" > /dev/null
+inputs=("$run/eval/selector" "$run/eval/selector-oracle-planner")
 for n in 10 25 50; do
   "$bin" eval sim --baseline "fixed-$n-stop-head" --checkpoint "$run/train-stop-head" --conditions all \
       --cases "$cases" --out "$run/eval/fixed-$n-stop-head" > /dev/null
