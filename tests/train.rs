@@ -89,7 +89,8 @@ fn sigint_checkpoints_and_resume_then_offline_evaluation_finish_the_run() {
     }
 
     let out = ok(&["eval", "offline", "--checkpoint", &run_str, "--labels", &validation, "--batch", "16"]);
-    assert!(out.contains("Stop Acc."), "{out}");
+    assert!(out.contains("Stop Acc.") && out.contains("AUC of s_0 − max s_n"), "{out}");
+    assert!(out.contains("command swap") && out.contains("pruning coordinates"), "{out}");
     let report = run.join(format!("eval/offline-step-{:07}", stopped + 2));
     let metrics: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(report.join("metrics.json")).unwrap()).unwrap();

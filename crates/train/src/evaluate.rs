@@ -11,6 +11,7 @@ use sparkvla_model::weights::load_trainable;
 use crate::checkpoint;
 use crate::config::{Phase, RunConfig};
 use crate::corpus::Corpus;
+use crate::diagnostics::Diagnostics;
 use crate::error::{Result, TrainError};
 use crate::offline::OfflineMetrics;
 use crate::phases::{AnchorSources, PlannerSource, evaluate_selector, selector_structure};
@@ -30,18 +31,21 @@ pub struct OfflineReport {
     pub metrics: OfflineMetrics,
     /// Mean loss on the labels.
     pub loss: f64,
+    /// Where the pruning looks and whether the command is read.
+    pub diagnostics: Diagnostics,
 }
 
 impl OfflineReport {
     /// The report as Markdown.
     pub fn markdown(&self) -> String {
         format!(
-            "# Offline evaluation\n\ncheckpoint `{}` (step {}), labels `{}`, annotated boundaries (Δ = 0)\n\n{}| loss | {:.4} |\n",
+            "# Offline evaluation\n\ncheckpoint `{}` (step {}), labels `{}`, annotated boundaries (Δ = 0)\n\n{}| loss | {:.4} |\n\n## Diagnostics\n\n{}",
             self.checkpoint.display(),
             self.step,
             self.labels.display(),
             self.metrics.markdown(),
-            self.loss
+            self.loss,
+            self.diagnostics.markdown()
         )
     }
 
@@ -90,7 +94,7 @@ pub fn evaluate_offline(
     load_trainable(&mut selector, &dir.join(checkpoint::WEIGHTS))?;
     let ids = corpus.spread(corpus.labels.table.len());
     let total = ids.len();
-    let (metrics, loss) = evaluate_selector(
+    let (metrics, loss, diagnostics) = evaluate_selector(
         &selector,
         &corpus,
         &ids,
@@ -99,7 +103,16 @@ pub fn evaluate_offline(
         &config,
         batch,
         device,
+        true,
         |n| progress(n, total),
     )?;
-    Ok(OfflineReport { checkpoint: dir, step: state.step, labels: labels.to_owned(), metrics, loss })
+    let diagnostics = diagnostics.expect("asked for");
+    Ok(OfflineReport {
+        checkpoint: dir,
+        step: state.step,
+        labels: labels.to_owned(),
+        metrics,
+        loss,
+        diagnostics,
+    })
 }

@@ -14,6 +14,7 @@ pub mod batch;
 pub mod checkpoint;
 pub mod config;
 pub mod corpus;
+pub mod diagnostics;
 pub mod error;
 pub mod evaluate;
 pub mod loss;

@@ -21,6 +21,7 @@ use crate::batch::{decision_tensors, onset_prompt, pixels};
 use crate::checkpoint::{self, TrainerState};
 use crate::config::{Phase, PlannerMode, RunConfig, SelectorObjective, SelectorVision};
 use crate::corpus::{Corpus, unjittered};
+use crate::diagnostics::{Diagnostics, DiagnosticsAccumulator, stop_margin};
 use crate::error::{Result, TrainError};
 use crate::loss::{SelectorTargets, selector_loss, stop_head_loss};
 use crate::offline::{OfflineAccumulator, OfflineMetrics};
@@ -379,7 +380,8 @@ pub fn selector_structure(config: &RunConfig, planner: &Planner, device: &Device
     selector
 }
 
-/// Scores of a batch of decisions, `[b, H + 1]`, and their validity.
+/// Scores of a batch of decisions, `[b, H + 1]`, their validity, and the pruning
+/// coordinates `[b, c, K, 2]`.
 pub fn selector_scores(
     selector: &Selector,
     samples: &[DecisionSample],
@@ -387,7 +389,7 @@ pub fn selector_scores(
     tokenizer: &CommandTokenizer,
     preset: &ModelPreset,
     device: &Device,
-) -> Result<(Tensor<2>, Tensor<2, Bool>)> {
+) -> Result<(Tensor<2>, Tensor<2, Bool>, Tensor<4>)> {
     let images: Vec<_> = samples.iter().map(|s| s.images.as_slice()).collect();
     let images = pixels(&images, preset.cameras, preset.vision.image_size, device)?;
     let tensors =
@@ -402,10 +404,11 @@ pub fn selector_scores(
         actions: tensors.actions,
         valid: tensors.valid.clone(),
     });
-    Ok((output.scores, tensors.valid))
+    Ok((output.scores, tensors.valid, output.coordinates))
 }
 
-/// Offline metrics and the mean loss of a selector over `ids` of `corpus`.
+/// Offline metrics and the mean loss of a selector over `ids` of `corpus`, with the
+/// [`Diagnostics`] when `diagnose` (a second scoring pass for the command swap).
 #[allow(clippy::too_many_arguments)]
 pub fn evaluate_selector(
     selector: &Selector,
@@ -416,16 +419,23 @@ pub fn evaluate_selector(
     config: &RunConfig,
     batch: usize,
     device: &Device,
+    diagnose: bool,
     mut progress: impl FnMut(usize),
-) -> Result<(OfflineMetrics, f64)> {
+) -> Result<(OfflineMetrics, f64, Option<Diagnostics>)> {
     let loader = corpus.loader(config.data.episode_cache)?;
     let mut accumulator = OfflineAccumulator::new(config.model.horizon);
+    let mut diagnostics = DiagnosticsAccumulator::new();
     let (mut loss, mut rows) = (0.0, 0usize);
     for_each_batch(&loader, ids, batch, |mut samples| {
         for sample in &mut samples {
             sample.labels = unjittered(sample, corpus);
         }
-        let (scores, _) = selector_scores(selector, &samples, anchors, tokenizer, &config.model, device)?;
+        let (scores, _, coordinates) =
+            selector_scores(selector, &samples, anchors, tokenizer, &config.model, device)?;
+        if diagnose {
+            let values: Vec<f32> = coordinates.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32");
+            diagnostics.add_coordinates(&values, values.len() / samples.len());
+        }
         let targets = SelectorTargets::from_priorities(samples.iter().map(|s| &s.labels), device);
         let objective = config.train.selector.objective;
         let l = match objective {
@@ -450,10 +460,65 @@ pub fn evaluate_selector(
         for (sample, row) in samples.iter().zip(values.chunks(width)) {
             accumulator.add(row, &sample.labels);
         }
+        if diagnose {
+            command_swap(
+                selector,
+                &samples,
+                &values,
+                corpus,
+                anchors,
+                tokenizer,
+                config,
+                device,
+                &mut diagnostics,
+            )?;
+        }
         progress(samples.len());
         Ok(())
     })?;
-    Ok((accumulator.finish(), loss / rows.max(1) as f64))
+    let diagnostics = diagnose.then(|| diagnostics.finish());
+    Ok((accumulator.finish(), loss / rows.max(1) as f64, diagnostics))
+}
+
+/// Scores the samples whose record has a next command again with that command in place of
+/// their own, and adds the change of each stop margin to `diagnostics`.
+#[allow(clippy::too_many_arguments)]
+fn command_swap(
+    selector: &Selector,
+    samples: &[DecisionSample],
+    scores: &[f32],
+    corpus: &Corpus,
+    anchors: &AnchorSources,
+    tokenizer: &CommandTokenizer,
+    config: &RunConfig,
+    device: &Device,
+    diagnostics: &mut DiagnosticsAccumulator,
+) -> Result<()> {
+    let width = config.model.horizon + 1;
+    let mut swapped = Vec::new();
+    let mut margins = Vec::new();
+    for (sample, row) in samples.iter().zip(scores.chunks(width)) {
+        let s = &sample.sample;
+        let dataset = &corpus.datasets[s.dataset_index.get() as usize];
+        let next = dataset.segments(s.episode_index).get(s.segment_index.get() as usize + 1);
+        let margin = stop_margin(row, &sample.labels.valid);
+        if let Some(next) = next
+            && margin.is_finite()
+            && next.command != sample.command
+        {
+            swapped.push(DecisionSample { command: next.command.clone(), ..sample.clone() });
+            margins.push(margin);
+        }
+    }
+    if swapped.is_empty() {
+        return Ok(());
+    }
+    let (scores, _, _) = selector_scores(selector, &swapped, anchors, tokenizer, &config.model, device)?;
+    let values: Vec<f32> = scores.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32");
+    for ((sample, row), margin) in swapped.iter().zip(values.chunks(width)).zip(margins) {
+        diagnostics.add_swap(margin, stop_margin(row, &sample.labels.valid));
+    }
+    Ok(())
 }
 
 impl PhaseModel for SelectorPhaseModel<'_> {
@@ -479,7 +544,7 @@ impl PhaseModel for SelectorPhaseModel<'_> {
     }
 
     fn loss(&self, model: &Selector, samples: &[DecisionSample], device: &Device) -> Result<StepLoss> {
-        let (scores, _) = selector_scores(
+        let (scores, _, _) = selector_scores(
             model,
             samples,
             &self.anchors,
@@ -500,7 +565,7 @@ impl PhaseModel for SelectorPhaseModel<'_> {
     fn validate(&self, model: &Selector, device: &Device) -> Result<Option<Metrics>> {
         let Some((corpus, ids, anchors)) = &self.validation else { return Ok(None) };
         let device = device.clone().inner();
-        let (metrics, loss) = evaluate_selector(
+        let (metrics, loss, _) = evaluate_selector(
             model,
             corpus,
             ids,
@@ -509,6 +574,7 @@ impl PhaseModel for SelectorPhaseModel<'_> {
             self.config,
             self.batch,
             &device,
+            false,
             |_| {},
         )?;
         let mut map = match serde_json::to_value(&metrics).expect("metrics serialise") {
