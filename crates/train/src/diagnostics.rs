@@ -159,7 +159,8 @@ mod tests {
         acc.add_coordinates(&[0.2, 0.8, 0.2, 0.8], 2);
         let still = acc.finish();
         assert_eq!(still.coordinate_std, 0.0);
-        assert_eq!((still.coordinate_x_range, still.coordinate_y_range), ([0.2, 0.2], [0.8, 0.8]));
+        let (x, y) = (f64::from(0.2f32), f64::from(0.8f32));
+        assert_eq!((still.coordinate_x_range, still.coordinate_y_range), ([x, x], [y, y]));
         acc.add_coordinates(&[0.4, 0.8], 2);
         let moved = acc.finish();
         // x is 0.2, 0.2, 0.4: std √(0.08/9) ≈ 0.0943; y never moves. Averaged over the axes.
