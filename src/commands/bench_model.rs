@@ -238,6 +238,7 @@ pub fn selector(args: SelectorBench) -> anyhow::Result<()> {
             anchor,
             actions: actions.clone(),
             valid: valid.clone(),
+            environment: None,
         };
         let loss = model.forward(input).scores.square().mean();
         let grads = GradientsParams::from_grads(loss.backward(), &model);
@@ -267,6 +268,7 @@ pub fn selector(args: SelectorBench) -> anyhow::Result<()> {
             anchor: anchor.clone(),
             actions: actions.clone(),
             valid: valid.clone(),
+            environment: None,
         };
         let scores = inference.forward(input).scores;
         let _ = sparkvla_model::decide_batch(&scores, &valid);

@@ -2,6 +2,9 @@
 
 /// Proprioceptive state `s_t`.
 pub const OBS_STATE: &str = "observation.state";
+/// Simulator state beside the cameras (object poses, drawer openings, what is held), as
+/// LIBERO datasets record it; optional.
+pub const OBS_ENV_STATE: &str = "observation.environment_state";
 /// Action `a_t`.
 pub const ACTION: &str = "action";
 /// Prefix shared by every camera feature (`observation.images.<camera>`).

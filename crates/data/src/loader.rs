@@ -52,6 +52,10 @@ pub struct DecisionSample {
     pub chunk_valid: Vec<bool>,
     /// State `s_t`, `[d_s]`.
     pub state: Vec<f32>,
+    /// Simulator state at `t` (`observation.environment_state`, normalised like the state),
+    /// `[d_e]`; empty when the dataset records none. Never a policy input: an auxiliary
+    /// target and the privileged probe's extra feature.
+    pub environment: Vec<f32>,
     /// Camera images at `t`.
     pub images: Vec<CameraImage>,
     /// The global instruction of the record.
@@ -87,6 +91,7 @@ impl Default for LoaderConfig {
 struct Normalizers {
     state: QuantileNormalizer,
     action: QuantileNormalizer,
+    environment: Option<QuantileNormalizer>,
 }
 
 /// Assembles [`DecisionSample`]s from the datasets a label set was built from.
@@ -143,13 +148,18 @@ impl<'a> DecisionLoader<'a> {
                     return Ok(None);
                 }
                 if let Some(shared) = &config.shared_stats {
-                    return Ok(Some(Normalizers { state: shared.state(), action: shared.actions() }));
+                    return Ok(Some(Normalizers {
+                        state: shared.state(),
+                        action: shared.actions(),
+                        environment: shared.environment(),
+                    }));
                 }
                 let path = dataset.root().join(keys::STATS_PATH);
                 let stats = dataset.stats().ok_or_else(|| DataError::MissingFile { path: path.clone() })?;
                 Ok(Some(Normalizers {
                     state: stats.feature(keys::OBS_STATE, &path)?.quantile_normalizer(),
                     action: stats.feature(keys::ACTION, &path)?.quantile_normalizer(),
+                    environment: stats.0.get(keys::OBS_ENV_STATE).map(|f| f.quantile_normalizer()),
                 }))
             })
             .collect::<Result<_>>()?;
@@ -218,7 +228,16 @@ impl<'a> DecisionLoader<'a> {
         let onset_frame = sample.onset_frame as usize;
         let mut state = frames.state_at(t).to_vec();
         let mut onset_state = frames.state_at(onset_frame).to_vec();
+        let mut environment = frames.environment_at(t).to_vec();
         if let Some(norm) = &self.normalizers[sample.dataset_index.get() as usize] {
+            match &norm.environment {
+                Some(environment_norm) if environment_norm.dim() == environment.len() => {
+                    environment_norm.normalize(&mut environment)
+                }
+                // Without a normaliser of its width the simulator state is dropped: raw, it
+                // would be a different input scale in every run.
+                _ => environment.clear(),
+            }
             norm.state.normalize(&mut state);
             norm.state.normalize(&mut onset_state);
             norm.action.normalize(&mut chunk);
@@ -261,6 +280,7 @@ impl<'a> DecisionLoader<'a> {
             chunk,
             chunk_valid,
             state,
+            environment,
             images,
             instruction: entry.tasks.first().cloned().unwrap_or_default(),
             command: segments[k].command.clone(),

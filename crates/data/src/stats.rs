@@ -139,13 +139,16 @@ pub struct NormStatsEntries {
     pub state: FeatureStats,
     /// `action`.
     pub actions: FeatureStats,
+    /// `observation.environment_state`, when every dataset of the mix records it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub environment_state: Option<FeatureStats>,
 }
 
 impl NormStats {
     /// Statistics over every frame of every dataset (episodes read in parallel).
     pub fn compute(datasets: &[crate::Dataset]) -> Result<Self> {
         use rayon::prelude::*;
-        let (mut state, mut action) = (Vec::new(), Vec::new());
+        let (mut state, mut action, mut environment) = (Vec::new(), Vec::new(), Vec::new());
         for dataset in datasets {
             let frames = crate::error::collect_in_order(
                 dataset.episodes().par_iter().map(|e| dataset.read_episode(e.index)),
@@ -153,6 +156,7 @@ impl NormStats {
             for f in &frames {
                 state.extend_from_slice(&f.state);
                 action.extend_from_slice(&f.action);
+                environment.extend_from_slice(&f.environment);
             }
         }
         let (state_dim, action_dim) =
@@ -169,10 +173,17 @@ impl NormStats {
                 ),
             ));
         }
+        let environment_dim = datasets.first().map_or(0, |d| d.environment_dim());
+        // Environment state is an auxiliary input: kept only when the whole mix records it
+        // at one width.
+        let environment_state = (environment_dim > 0
+            && datasets.iter().all(|d| d.environment_dim() == environment_dim))
+        .then(|| FeatureStats::compute(&environment, environment_dim));
         Ok(Self {
             norm_stats: NormStatsEntries {
                 state: FeatureStats::compute(&state, state_dim),
                 actions: FeatureStats::compute(&action, action_dim),
+                environment_state,
             },
         })
     }
@@ -196,6 +207,11 @@ impl NormStats {
     /// The action normaliser.
     pub fn actions(&self) -> QuantileNormalizer {
         self.norm_stats.actions.quantile_normalizer()
+    }
+
+    /// The environment-state normaliser, when the mix records environment state.
+    pub fn environment(&self) -> Option<QuantileNormalizer> {
+        self.norm_stats.environment_state.as_ref().map(FeatureStats::quantile_normalizer)
     }
 }
 

@@ -54,6 +54,44 @@ fn writer_output_reads_back_frame_for_frame() {
 }
 
 #[test]
+fn environment_state_is_written_read_back_and_normalised_by_the_mix() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = small();
+    let mut spec = synth::spec(&config);
+    spec.environment_names = vec!["object_x".into(), "drawer_opening".into()];
+    let mut writer = DatasetWriter::create(dir.path().join("ds"), spec).unwrap();
+    let mut written = Vec::new();
+    for i in 0..config.episodes {
+        let mut episode = synth::episode(&config, i).unwrap();
+        let frames = episode.action.len() / config.action_dim;
+        episode.environment_state = (0..frames * 2).map(|v| (v + i) as f32 * 0.01).collect();
+        written.push(episode.environment_state.clone());
+        writer.add_episode(&episode).unwrap();
+    }
+    // An episode without the declared feature is refused, naming it.
+    let mut bare = synth::episode(&config, 0).unwrap();
+    bare.environment_state.clear();
+    let message = writer.add_episode(&bare).unwrap_err().to_string();
+    assert!(message.contains("observation.environment_state"), "{message}");
+    let dataset = Dataset::open(&writer.finish().unwrap()).unwrap();
+    assert_eq!(dataset.environment_dim(), 2);
+    for (i, want) in written.iter().enumerate() {
+        let frames = dataset.read_episode(EpisodeIndex(i as i64)).unwrap();
+        assert_eq!(&frames.environment, want);
+        assert_eq!(frames.environment_at(1), &want[2..4]);
+    }
+    let stats = sparkvla_data::stats::NormStats::compute(std::slice::from_ref(&dataset)).unwrap();
+    let environment = stats.norm_stats.environment_state.as_ref().expect("the mix records it");
+    assert_eq!(environment.count, vec![written.iter().map(|w| w.len() as u64 / 2).sum::<u64>()]);
+    assert!(stats.environment().is_some());
+    // Datasets without the feature keep norm_stats.json to openpi's two entries.
+    let plain = synth::write_dataset(&dir.path().join("plain"), &config, &|| {}).unwrap();
+    let plain = sparkvla_data::stats::NormStats::compute(&[Dataset::open(&plain).unwrap()]).unwrap();
+    assert!(plain.norm_stats.environment_state.is_none());
+    assert!(!serde_json::to_string(&plain).unwrap().contains("environment"));
+}
+
+#[test]
 fn data_files_are_split_at_the_configured_size() {
     let dir = tempfile::tempdir().unwrap();
     let config = SynthConfig { episodes: 10, image_size: 32, ..SynthConfig::default() };

@@ -12,7 +12,7 @@ use crate::config::SuiteConfig;
 use crate::error::{EvalError, Result};
 use crate::executor::{Executor, ScriptedExecutor};
 use crate::rng::Rng;
-use crate::sim::{ACTION_DIM, Observation, STATE_DIM, Sim};
+use crate::sim::{ACTION_DIM, Observation, STATE_DIM, Sim, World};
 use crate::skill;
 use crate::task::{Family, Split, Task};
 use crate::workers;
@@ -70,6 +70,7 @@ pub fn dataset_spec(image_size: u32) -> DatasetSpec {
     spec.state_names =
         ["x", "y", "z", "rx", "ry", "rz", "finger_left", "finger_right"].map(String::from).to_vec();
     spec.action_names = ["dx", "dy", "dz", "drx", "dry", "drz", "gripper"].map(String::from).to_vec();
+    spec.environment_names = crate::sim::environment_names();
     spec
 }
 
@@ -135,13 +136,16 @@ pub fn collect(out: &Path, options: &CollectOptions, progress: &(dyn Fn() + Sync
 struct Recorder {
     state: Vec<f32>,
     action: Vec<f32>,
+    environment: Vec<f32>,
     images: [Vec<Vec<u8>>; 2],
 }
 
 impl Recorder {
-    fn frame(&mut self, observation: &Observation, action: &[f32; ACTION_DIM]) -> Result<()> {
+    /// Records the observation, the scene it was rendered from, and the action taken.
+    fn frame(&mut self, observation: &Observation, world: &World, action: &[f32; ACTION_DIM]) -> Result<()> {
         self.state.extend_from_slice(&observation.state);
         self.action.extend_from_slice(action);
+        self.environment.extend_from_slice(&world.environment_state());
         let size = observation.image_size;
         for (camera, image) in observation.images.iter().enumerate() {
             let png =
@@ -160,6 +164,7 @@ impl Recorder {
             task: task.instruction.clone(),
             state: self.state,
             action: self.action,
+            environment_state: self.environment,
             images: self.images.into(),
             segments,
             kind: Some(kind),
@@ -185,8 +190,9 @@ fn record(sim: &mut Sim, options: &CollectOptions, i: usize) -> Result<Option<Ep
                         return Ok(None);
                     }
                     let observation = sim.observe()?;
-                    let action = skill::act(subtask, &sim.world());
-                    recorder.frame(&observation, &action)?;
+                    let world = sim.world();
+                    let action = skill::act(subtask, &world);
+                    recorder.frame(&observation, &world, &action)?;
                     sim.step(&action);
                 }
                 segments.push(SegmentSpec { command: subtask.command(), onset, tau: Some(recorder.len()) });
@@ -220,7 +226,7 @@ fn record(sim: &mut Sim, options: &CollectOptions, i: usize) -> Result<Option<Ep
                         if tau.is_none() && subtask.done(&world) {
                             tau = Some(recorder.len());
                         }
-                        recorder.frame(&observation, action)?;
+                        recorder.frame(&observation, &world, action)?;
                         sim.step(action);
                         if recorder.len() as usize >= horizon {
                             break;
@@ -239,7 +245,7 @@ fn record(sim: &mut Sim, options: &CollectOptions, i: usize) -> Result<Option<Ep
     let withdraw = [0.0, 0.0, 1.0, 0.0, 0.0, 0.0, -1.0];
     for _ in 0..options.suite.settle_frames.max(1) {
         let observation = sim.observe()?;
-        recorder.frame(&observation, &withdraw)?;
+        recorder.frame(&observation, &sim.world(), &withdraw)?;
         sim.step(&withdraw);
     }
     // A segment must start inside the recording; one that would start at its end is cut.

@@ -54,6 +54,12 @@ impl TrainedModels {
         let planner_dir = state.planner_weights.clone().ok_or_else(|| {
             EvalError::Invalid(format!("{}: trainer.json names no planner (planner_weights)", dir.display()))
         })?;
+        if config.train.selector.privileged {
+            return Err(EvalError::Invalid(format!(
+                "{}: a privileged probe (train.selector.privileged) reads the simulator state; it bounds the features offline and is not a policy",
+                dir.display()
+            )));
+        }
         let source = PlannerSource::resolve(&planner_dir)?;
         let preset = config.model.clone();
         if preset.state_dim != STATE_DIM || preset.action_dim != ACTION_DIM || preset.cameras != 2 {
@@ -197,6 +203,7 @@ impl TrainedModels {
                 TensorData::new(vec![true; horizon + 1], [1, horizon + 1]),
                 &self.device,
             ),
+            environment: None,
         });
         Ok(output.scores.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 scores"))
     }

@@ -54,7 +54,46 @@ pub struct World {
     pub drawers: [f64; DRAWERS.len()],
 }
 
+/// Width of [`World::environment_state`]: object positions, drawer openings, and what is
+/// held (one slot per object and per drawer handle).
+pub const ENVIRONMENT_DIM: usize = 4 * OBJECTS.len() + 2 * DRAWERS.len();
+
+/// One name per dimension of [`World::environment_state`], as `info.json` lists them.
+pub fn environment_names() -> Vec<String> {
+    let mut names = Vec::with_capacity(ENVIRONMENT_DIM);
+    for object in &OBJECTS {
+        names.extend(["x", "y", "z"].map(|axis| format!("{}_{axis}", object.id)));
+    }
+    names.extend(DRAWERS.iter().map(|d| format!("drawer_{d}_opening")));
+    names.extend(OBJECTS.iter().map(|o| format!("holds_{}", o.id)));
+    names.extend(DRAWERS.iter().map(|d| format!("holds_drawer_{d}_handle")));
+    names
+}
+
 impl World {
+    /// The scene as LIBERO's `observation.environment_state` records it: object positions,
+    /// drawer openings and a one-hot of what the gripper holds, in [`environment_names`]
+    /// order. Not a policy input; recorded for auxiliary targets and the privileged probe.
+    pub fn environment_state(&self) -> [f32; ENVIRONMENT_DIM] {
+        let mut out = [0.0; ENVIRONMENT_DIM];
+        for (i, p) in self.objects.iter().enumerate() {
+            for axis in 0..3 {
+                out[3 * i + axis] = p[axis] as f32;
+            }
+        }
+        let drawers = 3 * OBJECTS.len();
+        for (d, opening) in self.drawers.iter().enumerate() {
+            out[drawers + d] = *opening as f32;
+        }
+        let held = drawers + DRAWERS.len();
+        match self.held {
+            Some(Grip::Object(i)) => out[held + i] = 1.0,
+            Some(Grip::Handle(d)) => out[held + OBJECTS.len() + d] = 1.0,
+            None => {}
+        }
+        out
+    }
+
     /// The fingertip point that grasps.
     pub fn grasp_point(&self) -> [f64; 3] {
         [self.hand[0], self.hand[1], self.hand[2] - scene::GRASP_OFFSET]

@@ -30,6 +30,10 @@ pub struct ModelPreset {
     pub action_dim: usize,
     /// State width `d_s` of the dataset.
     pub state_dim: usize,
+    /// Width of the datasets' `observation.environment_state` (simulator state), read only
+    /// by the pretraining's auxiliary target and the privileged probe; 0 when the datasets
+    /// record none.
+    pub environment_dim: usize,
     /// Cameras per observation.
     pub cameras: usize,
     /// Backbone layers `ℓ_m` of the shallow context pass.
@@ -137,6 +141,7 @@ impl ModelPreset {
             horizon: 50,
             action_dim: 7,
             state_dim: 8,
+            environment_dim: 0,
             cameras: 2,
             context_layers: 8,
             vision: VisionConfig::new(),

@@ -9,9 +9,15 @@
 //! the frame. The planner and the selector then start from these weights, as the
 //! paper's start from a pretrained VLA.
 //!
+//! Optionally a second head regresses the simulator state recorded beside the frame
+//! (`observation.environment_state`: where every object is, how far each drawer is
+//! open, what is held) from the same readout. It is an auxiliary target only, never an
+//! input: it asks the tower to see what decides whether a subtask is complete, which
+//! the next actions alone show only near the end of a segment.
+//!
 //! Shape legend: `b` batch, `c` cameras, `n` vision tokens per image, `L` command
-//! tokens, `A` predicted actions, `d_a` action width, `d_s` state width, `d`
-//! backbone width.
+//! tokens, `A` predicted actions, `d_a` action width, `d_s` state width, `d_e`
+//! environment-state width, `d` backbone width.
 
 use burn::config::Config;
 use burn::module::Module;
@@ -34,6 +40,10 @@ pub struct ActionPretrainConfig {
     /// Actions `A` predicted from each observation. Default: 10 (half a second at 20 Hz).
     #[config(default = 10)]
     pub actions: usize,
+    /// Width `d_e` of the simulator state regressed as an auxiliary target. Default: 0 (no
+    /// such head).
+    #[config(default = 0)]
+    pub environment_dim: usize,
 }
 
 /// The planner with a state encoder and an action head.
@@ -45,8 +55,19 @@ pub struct ActionPretrain {
     pub state_mlp: GeluMlp,
     /// Action head: `[d → d → A·d_a]`.
     pub action_head: GeluMlp,
+    /// Simulator-state head `[d → d → d_e]`, when the auxiliary target is on.
+    pub environment_head: Option<GeluMlp>,
     /// Actions `A` per prediction.
     pub actions: usize,
+}
+
+/// What [`ActionPretrain::forward`] predicts.
+#[derive(Debug)]
+pub struct PretrainOutput {
+    /// The next actions, `[b, A, d_a]`, in the normalised action space.
+    pub actions: Tensor<3>,
+    /// The simulator state, `[b, d_e]` normalised, when the model has that head.
+    pub environment: Option<Tensor<2>>,
 }
 
 impl ActionPretrainConfig {
@@ -57,6 +78,8 @@ impl ActionPretrainConfig {
             planner,
             state_mlp: GeluMlpConfig::new(self.state_dim, d, d).init(device),
             action_head: GeluMlpConfig::new(d, d, self.actions * self.action_dim).init(device),
+            environment_head: (self.environment_dim > 0)
+                .then(|| GeluMlpConfig::new(d, d, self.environment_dim).init(device)),
             actions: self.actions,
         }
     }
@@ -68,14 +91,14 @@ impl ActionPretrainConfig {
 }
 
 impl ActionPretrain {
-    /// Predicted actions for each observation and command.
+    /// Predicted actions (and simulator state) for each observation and command.
     ///
     /// # Shapes
     /// - `pixels`: `[b, c, 3, image, image]` in `[-1, 1]`
     /// - `state`: `[b, d_s]` normalised
     /// - `commands.ids`: `[b, L]`
-    /// - output: `[b, A, d_a]` in the dataset's normalised action space
-    pub fn forward(&self, pixels: Tensor<5>, state: Tensor<2>, commands: &Commands) -> Tensor<3> {
+    /// - output: actions `[b, A, d_a]`, environment `[b, d_e]`
+    pub fn forward(&self, pixels: Tensor<5>, state: Tensor<2>, commands: &Commands) -> PretrainOutput {
         let device = pixels.device();
         let images = self.planner.image_embeddings(pixels); // [b, c·n, d]
         let [b, image_tokens, d] = images.dims();
@@ -92,7 +115,9 @@ impl ActionPretrain {
         let last = Tensor::<1, Int>::from_data(TensorData::new(last, [b]), &device);
         let read = out.gather(1, last.reshape([b, 1, 1]).expand([b, 1, d])).reshape([b, d]);
         let action_dim = self.action_head.fc2.weight.dims()[1] / self.actions;
-        self.action_head.forward(read).reshape([b, self.actions, action_dim])
+        let environment = self.environment_head.as_ref().map(|head| head.forward(read.clone()));
+        let actions = self.action_head.forward(read).reshape([b, self.actions, action_dim]);
+        PretrainOutput { actions, environment }
     }
 }
 
@@ -120,11 +145,28 @@ mod tests {
         let state = random([2, config.state_dim], 2, &device);
         let commands = Commands::from_ids(&[vec![3, 4, 5], vec![6]], 0, &device);
         let out = model.forward(pixels, state, &commands);
-        assert_eq!(out.dims(), [2, 3, config.action_dim]);
-        let grads = out.powi_scalar(2).sum().backward();
+        assert_eq!(out.actions.dims(), [2, 3, config.action_dim]);
+        assert!(out.environment.is_none());
+        let grads = out.actions.powi_scalar(2).sum().backward();
         let patch = &model.planner.vision_tower.embeddings.patch_embedding.weight;
         let grad = patch.grad(&grads).expect("the vision tower learns from the actions");
         assert!(grad.abs().sum().into_scalar::<f32>() > 0.0);
+    }
+
+    #[test]
+    fn the_environment_head_trains_the_vision_tower_too() {
+        let device = device();
+        let config = config().with_environment_dim(5);
+        let model = config.init(&device);
+        let size = config.planner.vision.image_size;
+        let pixels = random([2, 2, 3, size, size], 5, &device);
+        let state = random([2, config.state_dim], 6, &device);
+        let out = model.forward(pixels, state, &Commands::from_ids(&[vec![3], vec![4, 5]], 0, &device));
+        let environment = out.environment.expect("the head is configured");
+        assert_eq!(environment.dims(), [2, 5]);
+        let grads = environment.powi_scalar(2).sum().backward();
+        let patch = &model.planner.vision_tower.embeddings.patch_embedding.weight;
+        assert!(patch.grad(&grads).expect("a gradient").abs().sum().into_scalar::<f32>() > 0.0);
     }
 
     #[test]
@@ -143,6 +185,6 @@ mod tests {
             Tensor::cat(vec![state.clone(), state], 0),
             &padded,
         );
-        crate::testing::assert_close(&alone, &pair.narrow(0, 0, 1), 1e-4);
+        crate::testing::assert_close(&alone.actions, &pair.actions.narrow(0, 0, 1), 1e-4);
     }
 }

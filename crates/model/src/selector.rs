@@ -15,6 +15,7 @@ use burn::tensor::{Bool, Device, Tensor};
 use crate::anchor::{Anchor, AnchorConfig};
 use crate::backbone::Backbone;
 use crate::context::{Commands, Context, ContextConfig};
+use crate::layers::{GeluMlp, GeluMlpConfig};
 use crate::planner::Planner;
 use crate::pruning::{Pruning, PruningConfig};
 use crate::scorer::{Scorer, ScorerConfig};
@@ -48,6 +49,11 @@ pub struct SelectorConfig {
     pub lora: LoraConfig,
     /// Cameras per observation.
     pub cameras: usize,
+    /// Width of the simulator state the privileged probe reads as one more context token
+    /// (`observation.environment_state`). Default: 0, the policy, which sees only the
+    /// cameras, the state and the command.
+    #[config(default = 0)]
+    pub environment_dim: usize,
 }
 
 impl SelectorConfig {
@@ -59,7 +65,14 @@ impl SelectorConfig {
             pruning: self.pruning.init(device),
             context: self.context.init(device),
             scorer: self.scorer.init(device),
+            environment: self.environment_mlp(device),
         }
+    }
+
+    /// `MLP_e` of the privileged probe, `[d_e → d → d]`; `None` for the policy.
+    fn environment_mlp(&self, device: &Device) -> Option<GeluMlp> {
+        let d = self.context.backbone.hidden_size;
+        (self.environment_dim > 0).then(|| GeluMlpConfig::new(self.environment_dim, d, d).init(device))
     }
 
     /// Chunk horizon `H`.
@@ -81,6 +94,9 @@ pub struct Selector {
     pub context: Context,
     /// Unified scorer.
     pub scorer: Scorer,
+    /// `MLP_e` of the privileged probe (simulator state → one context token); `None` for
+    /// the policy.
+    pub environment: Option<GeluMlp>,
 }
 
 /// One batch of decisions.
@@ -98,6 +114,9 @@ pub struct SelectorInput {
     pub actions: Tensor<3>,
     /// Candidate validity `v_0 … v_H`: `[b, H + 1]`.
     pub valid: Tensor<2, Bool>,
+    /// Normalised simulator state `[b, d_e]`, exactly when the selector is the privileged
+    /// probe.
+    pub environment: Option<Tensor<2>>,
 }
 
 /// Scores and the intermediate quantities a caller may want to inspect.
@@ -132,6 +151,7 @@ impl Selector {
             pruning: config.pruning.init(device),
             context,
             scorer: config.scorer.init(device),
+            environment: config.environment_mlp(device),
         }
     }
 
@@ -147,22 +167,28 @@ impl Selector {
 
     /// Scores one batch of decisions.
     pub fn forward(&self, input: SelectorInput) -> SelectorOutput {
-        let visual = self.vision.forward_cameras(input.images); // [b, c, n, d_v]
-        self.forward_visual(visual, input.state, &input.commands, input.anchor, input.actions, input.valid)
+        let visual = self.vision.forward_cameras(input.images.clone()); // [b, c, n, d_v]
+        self.forward_visual(visual, input)
     }
 
-    /// As [`Selector::forward`], from precomputed (frozen) vision tokens `[b, c, n, d_v]`.
-    pub fn forward_visual(
-        &self,
-        visual: Tensor<4>,
-        state: Tensor<2>,
-        commands: &Commands,
-        anchor: Tensor<2>,
-        actions: Tensor<3>,
-        valid: Tensor<2, Bool>,
-    ) -> SelectorOutput {
-        let pruned = self.pruning.forward(anchor.clone(), visual);
-        let hidden = self.context.forward(pruned.tokens, state, commands); // [b, d]
+    /// As [`Selector::forward`], from precomputed (frozen) vision tokens `[b, c, n, d_v]`
+    /// (`input.images` is not read).
+    ///
+    /// # Panics
+    /// If `input.environment` is given to the policy or missing for the privileged probe.
+    pub fn forward_visual(&self, visual: Tensor<4>, input: SelectorInput) -> SelectorOutput {
+        let SelectorInput { state, commands, anchor, actions, valid, environment, .. } = input;
+        let pruned = self.pruning.forward(anchor.clone(), visual); // tokens [b, c·K, d]
+        let tokens = match (&self.environment, environment) {
+            (None, None) => pruned.tokens,
+            (Some(mlp), Some(environment)) => {
+                let token = mlp.forward(environment).unsqueeze_dim::<3>(1); // [b, 1, d]
+                Tensor::cat(vec![pruned.tokens, token], 1) // [b, c·K + 1, d]
+            }
+            (None, Some(_)) => panic!("simulator state given to a selector that is not the privileged probe"),
+            (Some(_), None) => panic!("the privileged probe needs the simulator state"),
+        };
+        let hidden = self.context.forward(tokens, state, &commands); // [b, d]
         let scores = self.scorer.forward(anchor, hidden.clone(), actions, valid);
         SelectorOutput { scores, coordinates: pruned.coordinates, hidden }
     }

@@ -46,6 +46,7 @@ fn batch(config: &SelectorConfig, b: usize, device: &Device) -> Batch {
             anchor: Tensor::zeros([b, d], device),
             actions: uniform([b, h, config.scorer.action_dim], 3, device),
             valid: Tensor::<2, Bool>::from_data(TensorData::new(valid, [b, h + 1]), device),
+            environment: None,
         },
         pool: uniform([b, 3, d], 4, device),
     }
@@ -64,6 +65,25 @@ fn scores_stop_and_every_prefix() {
     assert_eq!(out.coordinates.dims(), [2, config.cameras, config.pruning.tokens, 2]);
     let decisions = decide_batch(&out.scores, &valid);
     assert_eq!(decisions.len(), 2);
+}
+
+#[test]
+fn the_privileged_probe_reads_the_simulator_state() {
+    let device = Device::flex();
+    let config = preset().selector_config().with_environment_dim(5);
+    let selector = config.init(&device);
+    let scores = |environment: Tensor<2>| {
+        let mut batch = batch(&config, 2, &device);
+        batch.input.anchor = selector.anchor(batch.pool, &[3, 1]);
+        batch.input.environment = Some(environment);
+        selector.forward(batch.input).scores
+    };
+    let a = scores(uniform([2, 5], 11, &device));
+    let b = scores(uniform([2, 5], 12, &device));
+    assert_eq!(a.dims(), [2, config.horizon() + 1]);
+    let change: f32 = (a - b).abs().max().into_scalar();
+    assert!(change > 1e-4, "the simulator state reaches the scores (max change {change})");
+    assert!(preset().selector_config().init(&device).environment.is_none(), "the policy has no such input");
 }
 
 fn context_hidden(selector: &Selector, config: &SelectorConfig, device: &Device) -> Tensor<2> {

@@ -93,6 +93,24 @@ pub fn decision_tensors(
     })
 }
 
+/// The normalised simulator state of every sample, `[b, d_e]`, for the auxiliary
+/// pretraining target and the privileged probe.
+pub fn environment(samples: &[DecisionSample], environment_dim: usize, device: &Device) -> Result<Tensor<2>> {
+    if let Some(sample) = samples.iter().find(|s| s.environment.len() != environment_dim) {
+        return Err(TrainError::config(
+            "model.environment_dim",
+            format!(
+                "is {environment_dim}, {} has {} values of `observation.environment_state` \
+                 (its dataset records none, or the run's norm_stats.json has no entry for it)",
+                sample.sample.sample_id,
+                sample.environment.len()
+            ),
+        ));
+    }
+    let rows: Vec<&[f32]> = samples.iter().map(|s| s.environment.as_slice()).collect();
+    Ok(matrix(&rows, environment_dim, device))
+}
+
 /// The planner's prompt for the subtask a sample belongs to, at its onset frame:
 /// instruction, the commands so far, and the onset state.
 pub fn onset_prompt(

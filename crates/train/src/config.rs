@@ -158,6 +158,10 @@ pub struct PretrainPhase {
     pub lr: f64,
     /// Actions predicted from each observation (at most `model.horizon`).
     pub actions: usize,
+    /// Weight of the auxiliary regression of the recorded simulator state
+    /// (`observation.environment_state`, `model.environment_dim` wide) beside the action
+    /// loss; 0 turns it off.
+    pub environment_weight: f64,
 }
 
 /// `[train.planner]`.
@@ -193,6 +197,10 @@ pub struct SelectorPhase {
     pub vision: SelectorVision,
     /// What the phase trains the scores for.
     pub objective: SelectorObjective,
+    /// Train the privileged probe instead of the policy: the same selector with the
+    /// recorded simulator state as one more context token. It bounds what the features
+    /// could reach; `eval sim` refuses it.
+    pub privileged: bool,
 }
 
 /// The selector phase's objective.
@@ -336,7 +344,12 @@ impl RunConfig {
                 checkpoint_every: 1,
                 validate_every: 1,
                 validation_samples: 1,
-                pretrain: PretrainPhase { optimization: optimization.clone(), lr: 1e-3, actions: 1 },
+                pretrain: PretrainPhase {
+                    optimization: optimization.clone(),
+                    lr: 1e-3,
+                    actions: 1,
+                    environment_weight: 0.0,
+                },
                 planner: PlannerPhase {
                     optimization: optimization.clone(),
                     lr: 1e-4,
@@ -351,6 +364,7 @@ impl RunConfig {
                     planner: PathBuf::new(),
                     vision: SelectorVision::Frozen,
                     objective: SelectorObjective::Unified,
+                    privileged: false,
                 },
             },
         }
@@ -441,6 +455,17 @@ impl RunConfig {
                     format!("{actions} is outside 1..={} (model.horizon)", self.model.horizon),
                 );
             }
+            let weight = train.pretrain.environment_weight;
+            if !(weight >= 0.0 && weight.is_finite()) {
+                return invalid("train.pretrain.environment_weight", format!("{weight} must be ≥ 0"));
+            }
+            if weight > 0.0 && self.model.environment_dim == 0 {
+                return invalid(
+                    "train.pretrain.environment_weight",
+                    "is positive but `model.environment_dim` is 0: there is no simulator state to regress"
+                        .into(),
+                );
+            }
         }
         if train.phases.contains(&Phase::Planner) {
             positive("train.planner.lr", train.planner.lr)?;
@@ -455,6 +480,12 @@ impl RunConfig {
             positive("train.selector.lr.coordinates", s.lr.coordinates)?;
             if !(s.lambda_stop >= 0.0) {
                 return invalid("train.selector.lambda_stop", "must be ≥ 0".into());
+            }
+            if s.privileged && self.model.environment_dim == 0 {
+                return invalid(
+                    "train.selector.privileged",
+                    "is true but `model.environment_dim` is 0: the probe reads the simulator state".into(),
+                );
             }
             if self.model.lora.rank == 0 {
                 return invalid("model.lora.rank", "is 0: the selector phase trains LoRA adapters".into());
@@ -616,10 +647,18 @@ mod tests {
             ("train.phases=[\"pretrain\", \"selector\"]", "train.phases"),
             ("train.pretrain.actions=0", "train.pretrain.actions"),
             ("train.pretrain.actions=51", "train.pretrain.actions"),
+            ("train.pretrain.environment_weight=-1", "train.pretrain.environment_weight"),
         ] {
             let message = load(&[set]).unwrap_err().to_string();
             assert!(message.contains(field), "{set}: {message}");
         }
+        // Simulator state is needed only where something reads it.
+        for set in ["train.pretrain.environment_weight=1", "train.selector.privileged=true"] {
+            let message = load(&[set, "model.environment_dim=0"]).unwrap_err().to_string();
+            assert!(message.contains(set.split('=').next().unwrap()), "{set}: {message}");
+            assert!(load(&[set]).is_ok(), "{set} with the suite's 20-wide state");
+        }
+        assert!(load(&["model.environment_dim=0"]).is_ok(), "the policy needs no simulator state");
     }
 
     #[test]

@@ -368,10 +368,12 @@ impl<'a> SelectorPhaseModel<'a> {
 }
 
 /// The selector a run trains on `planner`: its heads fresh, LoRA on the context layers, the
-/// rest of the shared planner frozen, the vision tower as `train.selector.vision` says.
-/// Evaluation builds the same structure, so a checkpoint's trainable tensors fit it.
+/// rest of the shared planner frozen, the vision tower as `train.selector.vision` says, and
+/// the simulator-state token when it is the privileged probe. Evaluation builds the same
+/// structure, so a checkpoint's trainable tensors fit it.
 pub fn selector_structure(config: &RunConfig, planner: &Planner, device: &Device) -> Selector {
-    let selector_config = config.model.selector_config();
+    let environment_dim = if config.train.selector.privileged { config.model.environment_dim } else { 0 };
+    let selector_config = config.model.selector_config().with_environment_dim(environment_dim);
     let mut selector =
         Selector::from_planner(&selector_config, planner, device).with_lora(&selector_config.lora);
     if config.train.selector.vision == SelectorVision::Trained {
@@ -396,6 +398,10 @@ pub fn selector_scores(
         decision_tensors(samples, tokenizer, (preset.horizon, preset.state_dim, preset.action_dim), device)?;
     let (pool, lengths) = anchors.pools(samples, device)?;
     let anchor = selector.anchor(pool, &lengths);
+    let environment = match selector.environment {
+        Some(_) => Some(crate::batch::environment(samples, preset.environment_dim, device)?),
+        None => None,
+    };
     let output = selector.forward(SelectorInput {
         images,
         state: tensors.state,
@@ -403,6 +409,7 @@ pub fn selector_scores(
         anchor,
         actions: tensors.actions,
         valid: tensors.valid.clone(),
+        environment,
     });
     Ok((output.scores, tensors.valid, output.coordinates))
 }

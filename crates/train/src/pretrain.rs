@@ -7,6 +7,10 @@
 //! before the annotated boundary of a completed segment. Samples past the boundary
 //! (whose recorded chunk already serves the next command) and samples of segments that
 //! never completed (whose end is not annotated) add nothing to the loss.
+//!
+//! With `train.pretrain.environment_weight > 0` the loss adds that weight times the mean
+//! squared error of the simulator-state head on every sample, and validation reports
+//! its `environment_explained` (R² against the per-dimension mean).
 
 use std::path::Path;
 
@@ -20,7 +24,7 @@ use sparkvla_model::pretrain::{ActionPretrain, ActionPretrainConfig};
 use sparkvla_model::tokenizer::CommandTokenizer;
 use sparkvla_model::weights::{load_module, load_planner, save_module};
 
-use crate::batch::{decision_tensors, pixels};
+use crate::batch::{decision_tensors, environment, pixels};
 use crate::checkpoint::{self, TrainerState};
 use crate::config::{Phase, RunConfig};
 use crate::corpus::Corpus;
@@ -48,6 +52,8 @@ struct Regression {
     squared_target: Tensor<1>,
     /// Action values in the target rows.
     count: usize,
+    /// The simulator-state head's prediction and target, `[b, d_e]` each, when it is on.
+    environment: Option<(Tensor<2>, Tensor<2>)>,
 }
 
 impl<'a> PretrainPhaseModel<'a> {
@@ -79,7 +85,12 @@ impl<'a> PretrainPhaseModel<'a> {
             device,
         )?;
         let commands = Commands::from_ids(&tensors.commands, self.tokenizer.pad, device);
-        let predicted = model.forward(pixels, tensors.state, &commands); // [b, A, d_a]
+        let output = model.forward(pixels, tensors.state, &commands);
+        let environment = match output.environment {
+            Some(predicted) => Some((predicted, environment(samples, preset.environment_dim, device)?)),
+            None => None,
+        };
+        let predicted = output.actions; // [b, A, d_a]
         let [b, actions, action_dim] = predicted.dims();
         let targets = tensors.actions.narrow(1, 0, actions); // [b, A, d_a]
         let rows = own_rows(samples, actions);
@@ -96,7 +107,41 @@ impl<'a> PretrainPhaseModel<'a> {
             squared_error: error.powi_scalar(2).sum(),
             squared_target: (targets * mask).powi_scalar(2).sum(),
             count,
+            environment,
         })
+    }
+}
+
+/// R² of a multi-output regression against each output's own mean, accumulated over
+/// batches: `1 − Σ (ŷ − y)² / Σ (y − ȳ)²`.
+#[derive(Debug, Default)]
+pub struct ExplainedVariance {
+    squared_error: f64,
+    sum: Vec<f64>,
+    sum_of_squares: Vec<f64>,
+    rows: usize,
+}
+
+impl ExplainedVariance {
+    /// Adds `[n, width]` row-major predictions and targets.
+    pub fn add(&mut self, predicted: &[f32], target: &[f32], width: usize) {
+        assert_eq!(predicted.len(), target.len(), "one prediction per target");
+        self.sum.resize(width, 0.0);
+        self.sum_of_squares.resize(width, 0.0);
+        for (i, (&p, &y)) in predicted.iter().zip(target).enumerate() {
+            let (p, y) = (f64::from(p), f64::from(y));
+            self.squared_error += (p - y).powi(2);
+            self.sum[i % width] += y;
+            self.sum_of_squares[i % width] += y * y;
+        }
+        self.rows += target.len() / width.max(1);
+    }
+
+    /// The R², or `None` before any row or when the targets do not vary.
+    pub fn finish(&self) -> Option<f64> {
+        let n = self.rows as f64;
+        let total: f64 = self.sum.iter().zip(&self.sum_of_squares).map(|(s, q)| q - s * s / n).sum();
+        (self.rows > 0 && total > 0.0).then(|| 1.0 - self.squared_error / total)
     }
 }
 
@@ -121,8 +166,11 @@ pub fn own_rows(samples: &[DecisionSample], actions: usize) -> Vec<bool> {
 
 /// The module the phase trains, from the run's preset.
 pub fn pretrain_config(config: &RunConfig) -> ActionPretrainConfig {
+    let environment_dim =
+        if config.train.pretrain.environment_weight > 0.0 { config.model.environment_dim } else { 0 };
     ActionPretrainConfig::new(config.model.planner_config(), config.model.state_dim, config.model.action_dim)
         .with_actions(config.train.pretrain.actions)
+        .with_environment_dim(environment_dim)
 }
 
 /// The planner of the run's last pretraining checkpoint, for the planner phase to start
@@ -172,9 +220,18 @@ impl PhaseModel for PretrainPhaseModel<'_> {
         // A batch with no target row (every sample past its boundary) still steps: its
         // loss is zero and so are its gradients.
         let count = regression.count.max(1) as f64;
-        let loss = regression.squared_error / count;
+        let actions = regression.squared_error / count;
         let baseline = regression.squared_target / count;
-        Ok(StepLoss { total: loss, parts: vec![("zero_predictor", baseline)] })
+        let mut parts = vec![("actions", actions.clone()), ("zero_predictor", baseline)];
+        let total = match regression.environment {
+            Some((predicted, target)) => {
+                let environment = (predicted - target).powi_scalar(2).mean();
+                parts.push(("environment", environment.clone()));
+                actions + environment * self.config.train.pretrain.environment_weight
+            }
+            None => actions,
+        };
+        Ok(StepLoss { total, parts })
     }
 
     fn validate(&self, model: &ActionPretrain, device: &Device) -> Result<Option<Metrics>> {
@@ -182,11 +239,17 @@ impl PhaseModel for PretrainPhaseModel<'_> {
         let device = device.clone().inner();
         let loader = corpus.loader(self.config.data.episode_cache)?;
         let (mut error, mut target, mut count) = (0.0f64, 0.0f64, 0usize);
+        let mut environment = ExplainedVariance::default();
         for_each_batch(&loader, ids, self.batch, |samples| {
             let r = self.regression(model, &samples, &device)?;
             error += f64::from(r.squared_error.into_scalar::<f32>());
             target += f64::from(r.squared_target.into_scalar::<f32>());
             count += r.count;
+            if let Some((predicted, truth)) = r.environment {
+                let width = truth.dims()[1];
+                let values = |t: Tensor<2>| t.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32");
+                environment.add(&values(predicted), &values(truth), width);
+            }
             Ok(())
         })?;
         let mut metrics = Metrics::new();
@@ -195,6 +258,9 @@ impl PhaseModel for PretrainPhaseModel<'_> {
         // The share of the targets' mean square the prediction explains (1 − MSE / E[a²]).
         metrics.insert("explained".into(), (1.0 - error / target.max(f64::MIN_POSITIVE)).into());
         metrics.insert("action_values".into(), (count as u64).into());
+        if let Some(r2) = environment.finish() {
+            metrics.insert("environment_explained".into(), r2.into());
+        }
         Ok(Some(metrics))
     }
 
@@ -202,5 +268,24 @@ impl PhaseModel for PretrainPhaseModel<'_> {
 
     fn describe(&self, model: &ActionPretrain) -> String {
         crate::phases::describe(model, self.config)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::ExplainedVariance;
+
+    #[test]
+    fn explained_variance_is_one_for_the_truth_and_zero_for_the_mean() {
+        let target = [1.0, 10.0, 3.0, 20.0, 5.0, 30.0];
+        let mut exact = ExplainedVariance::default();
+        exact.add(&target, &target, 2);
+        assert_eq!(exact.finish(), Some(1.0));
+        // Predicting each column's mean explains nothing, whatever the columns' scales.
+        let mut mean = ExplainedVariance::default();
+        mean.add(&[3.0, 20.0, 3.0, 20.0], &target[..4], 2);
+        mean.add(&[3.0, 20.0], &target[4..], 2);
+        assert!(mean.finish().unwrap().abs() < 1e-12);
+        assert_eq!(ExplainedVariance::default().finish(), None);
     }
 }

@@ -629,7 +629,15 @@ impl<'a> McapImporter<'a> {
         };
         Ok(Built::Episode(
             BuiltEpisode {
-                episode: Episode { task: instruction, state, action, images, segments, kind: Some(map.kind) },
+                episode: Episode {
+                    task: instruction,
+                    state,
+                    action,
+                    environment_state: Vec::new(),
+                    images,
+                    segments,
+                    kind: Some(map.kind),
+                },
                 state_dim,
                 action_dim,
                 state_names,

@@ -69,10 +69,15 @@ pub struct EpisodeFrames {
     pub state: Vec<f32>,
     /// `action`, `[T, action_dim]` row-major.
     pub action: Vec<f32>,
+    /// `observation.environment_state`, `[T, environment_dim]` row-major; empty when the
+    /// dataset records none.
+    pub environment: Vec<f32>,
     /// Width of a state row.
     pub state_dim: usize,
     /// Width of an action row.
     pub action_dim: usize,
+    /// Width of an environment-state row (0 when the dataset records none).
+    pub environment_dim: usize,
 }
 
 impl EpisodeFrames {
@@ -94,6 +99,11 @@ impl EpisodeFrames {
     /// Action `a_t`.
     pub fn action_at(&self, t: usize) -> &[f32] {
         &self.action[t * self.action_dim..(t + 1) * self.action_dim]
+    }
+
+    /// Environment state at `t` (empty when the dataset records none).
+    pub fn environment_at(&self, t: usize) -> &[f32] {
+        &self.environment[t * self.environment_dim..(t + 1) * self.environment_dim]
     }
 }
 
@@ -288,6 +298,11 @@ impl Dataset {
         self.info.features[keys::ACTION].numel()
     }
 
+    /// Width of `observation.environment_state`; 0 when the dataset records none.
+    pub fn environment_dim(&self) -> usize {
+        self.info.features.get(keys::OBS_ENV_STATE).map_or(0, |f| f.numel())
+    }
+
     /// Length and segments of every episode, as labelling needs them.
     pub fn records(&self) -> Vec<RecordMeta> {
         self.episodes
@@ -451,19 +466,22 @@ impl Dataset {
         let entry = self.episode(episode)?;
         let path = self.files[entry.file].path.clone();
         let at = |field: &str| Origin::file(&path).episode(episode).field(field);
-        let batches = self.read_rows(
-            episode,
-            None,
-            &[keys::FRAME_INDEX, keys::EPISODE_INDEX, keys::OBS_STATE, keys::ACTION],
-        )?;
-        let (state_dim, action_dim) = (self.state_dim(), self.action_dim());
+        let (state_dim, action_dim, environment_dim) =
+            (self.state_dim(), self.action_dim(), self.environment_dim());
+        let mut columns = vec![keys::FRAME_INDEX, keys::EPISODE_INDEX, keys::OBS_STATE, keys::ACTION];
+        if environment_dim > 0 {
+            columns.push(keys::OBS_ENV_STATE);
+        }
+        let batches = self.read_rows(episode, None, &columns)?;
         let mut frames = EpisodeFrames {
             episode,
             frame_index: Vec::with_capacity(entry.length as usize),
             state: Vec::with_capacity(entry.length as usize * state_dim),
             action: Vec::with_capacity(entry.length as usize * action_dim),
+            environment: Vec::with_capacity(entry.length as usize * environment_dim),
             state_dim,
             action_dim,
+            environment_dim,
         };
         let mut episode_column = Vec::new();
         for batch in &batches {
@@ -482,6 +500,12 @@ impl Dataset {
                 .map_err(|r| DataError::invalid(at(keys::OBS_STATE), offset_row_message(r, rows_before)))?;
             extend_float_vectors(&col(keys::ACTION)?, action_dim, &mut frames.action)
                 .map_err(|r| DataError::invalid(at(keys::ACTION), offset_row_message(r, rows_before)))?;
+            if environment_dim > 0 {
+                extend_float_vectors(&col(keys::OBS_ENV_STATE)?, environment_dim, &mut frames.environment)
+                    .map_err(|r| {
+                        DataError::invalid(at(keys::OBS_ENV_STATE), offset_row_message(r, rows_before))
+                    })?;
+            }
         }
         if frames.len() != entry.length as usize {
             return Err(DataError::invalid(
@@ -506,9 +530,11 @@ impl Dataset {
                 ),
             ));
         }
-        for (field, values, dim) in
-            [(keys::OBS_STATE, &frames.state, state_dim), (keys::ACTION, &frames.action, action_dim)]
-        {
+        for (field, values, dim) in [
+            (keys::OBS_STATE, &frames.state, state_dim),
+            (keys::ACTION, &frames.action, action_dim),
+            (keys::OBS_ENV_STATE, &frames.environment, environment_dim),
+        ] {
             if let Some(i) = values.iter().position(|v| !v.is_finite()) {
                 return Err(DataError::invalid(
                     at(field),

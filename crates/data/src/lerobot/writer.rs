@@ -57,6 +57,9 @@ pub struct DatasetSpec {
     pub state_names: Vec<String>,
     /// One name per action dimension.
     pub action_names: Vec<String>,
+    /// One name per dimension of `observation.environment_state`; empty when the dataset
+    /// records none.
+    pub environment_names: Vec<String>,
     /// Cameras.
     pub cameras: Vec<CameraSpec>,
     /// Files per chunk folder.
@@ -73,6 +76,7 @@ impl DatasetSpec {
             robot_type: "unknown".into(),
             state_names: (0..state_dim).map(|i| format!("state_{i}")).collect(),
             action_names: (0..action_dim).map(|i| format!("action_{i}")).collect(),
+            environment_names: Vec::new(),
             cameras,
             chunks_size: DEFAULT_CHUNKS_SIZE,
             data_files_size_in_mb: DEFAULT_DATA_FILES_SIZE_IN_MB,
@@ -100,6 +104,8 @@ pub struct Episode {
     pub state: Vec<f32>,
     /// `[T, action_dim]` row-major.
     pub action: Vec<f32>,
+    /// `[T, environment_dim]` row-major; empty when the spec records no environment state.
+    pub environment_state: Vec<f32>,
     /// `images[camera][frame]`: PNG bytes, cameras in [`DatasetSpec::cameras`] order.
     pub images: Vec<Vec<Vec<u8>>>,
     /// Subtasks, in order.
@@ -178,6 +184,8 @@ impl DatasetWriter {
         }
         std::fs::create_dir_all(&staging).map_err(|e| DataError::io(&staging, e))?;
         let schema = data_schema(&spec);
+        let environment = (!spec.environment_names.is_empty())
+            .then_some((keys::OBS_ENV_STATE, spec.environment_names.len()));
         let numeric = [
             (keys::OBS_STATE, spec.state_names.len()),
             (keys::ACTION, spec.action_names.len()),
@@ -188,6 +196,7 @@ impl DatasetWriter {
             (keys::TASK_INDEX, 1),
         ]
         .into_iter()
+        .chain(environment)
         .map(|(k, d)| (k, (Vec::new(), d)))
         .collect();
         Ok(Self {
@@ -233,9 +242,18 @@ impl DatasetWriter {
                 format!("{} values, expected {length} frames × {da}", episode.action.len()),
             ));
         }
-        for (field, values, dim) in
-            [(keys::OBS_STATE, &episode.state, ds), (keys::ACTION, &episode.action, da)]
-        {
+        let de = self.spec.environment_names.len();
+        if episode.environment_state.len() != length * de {
+            return Err(DataError::invalid(
+                at().field(keys::OBS_ENV_STATE),
+                format!("{} values, expected {length} frames × {de}", episode.environment_state.len()),
+            ));
+        }
+        for (field, values, dim) in [
+            (keys::OBS_STATE, &episode.state, ds),
+            (keys::ACTION, &episode.action, da),
+            (keys::OBS_ENV_STATE, &episode.environment_state, de),
+        ] {
             if let Some(i) = values.iter().position(|v| !v.is_finite()) {
                 return Err(DataError::invalid(
                     at().field(field),
@@ -321,6 +339,9 @@ impl DatasetWriter {
             float_vectors(&episode.state, self.spec.state_names.len()),
             float_vectors(&episode.action, self.spec.action_names.len()),
         ];
+        if !self.spec.environment_names.is_empty() {
+            columns.push(float_vectors(&episode.environment_state, self.spec.environment_names.len()));
+        }
         for images in &episode.images {
             columns.push(image_structs(images));
         }
@@ -390,6 +411,7 @@ impl DatasetWriter {
         };
         push(&mut self.numeric, keys::OBS_STATE, &mut episode.state.iter().copied());
         push(&mut self.numeric, keys::ACTION, &mut episode.action.iter().copied());
+        push(&mut self.numeric, keys::OBS_ENV_STATE, &mut episode.environment_state.iter().copied());
         push(&mut self.numeric, keys::TIMESTAMP, &mut (0..length).map(|i| i as f32 / fps));
         push(&mut self.numeric, keys::FRAME_INDEX, &mut (0..length).map(|i| i as f32));
         push(&mut self.numeric, keys::EPISODE_INDEX, &mut std::iter::repeat_n(index as f32, length));
@@ -502,6 +524,9 @@ fn data_schema(spec: &DatasetSpec) -> Arc<Schema> {
         Field::new(keys::OBS_STATE, vector(spec.state_names.len()), false),
         Field::new(keys::ACTION, vector(spec.action_names.len()), false),
     ];
+    if !spec.environment_names.is_empty() {
+        fields.push(Field::new(keys::OBS_ENV_STATE, vector(spec.environment_names.len()), false));
+    }
     fields.extend(spec.cameras.iter().map(|c| Field::new(&c.key, image_struct_type(), false)));
     fields.extend([
         Field::new(keys::TIMESTAMP, DataType::Float32, false),
@@ -527,6 +552,16 @@ fn features(spec: &DatasetSpec) -> BTreeMap<String, FeatureSpec> {
         ),
         (keys::TIMESTAMP.to_string(), feature(Dtype::Float32, vec![1], serde_json::Value::Null)),
     ]);
+    if !spec.environment_names.is_empty() {
+        out.insert(
+            keys::OBS_ENV_STATE.to_string(),
+            feature(
+                Dtype::Float32,
+                vec![spec.environment_names.len()],
+                serde_json::json!(spec.environment_names),
+            ),
+        );
+    }
     for key in [keys::FRAME_INDEX, keys::EPISODE_INDEX, keys::INDEX, keys::TASK_INDEX] {
         out.insert(key.to_string(), feature(Dtype::Int64, vec![1], serde_json::Value::Null));
     }
