@@ -24,8 +24,10 @@ mkdir -p "$run"
 "$bin" labels show --labels "$run/labels" --sample 10
 "$bin" bench loader --dataset "$run/rollouts" --samples 1000 --no-reference
 start=$(date +%s)
+# The synthetic frames show each subtask's progress plainly; the pretraining phase, which the
+# robocerebra-mini quickstart needs, is left out here.
 "$bin" train --config configs/mini.toml --set data.labels="$run/labels" --set data.validation="$run/labels-val" \
-    --set train.run_dir="$run/train"
+    --set train.run_dir="$run/train" --set 'train.phases=["planner", "selector"]'
 echo "mini training (planner and selector) took $(( $(date +%s) - start )) s"
 "$bin" eval offline --checkpoint "$run/train" --labels "$run/labels-val"
 echo "pipeline finished: datasets, labels, the trained run and its offline report are in $run"

@@ -2,8 +2,9 @@
 # The whole mini pipeline on a fresh machine: MuJoCo set-up → collect demonstrations and
 # rollouts in the robocerebra-mini suite → priority labels → pretrain, then train the mini
 # planner and selector, and the stop-head baseline on the same planner → closed-loop
-# evaluation on all six conditions (the selector with its trained planner and with the
-# oracle's commands), with the baselines on the same held-out cases → one report. Everything lands in runs/quickstart (override with RUN=DIR;
+# evaluation on all six conditions (the selector and the stop heads with their trained
+# planner and with the oracle's commands), with the baselines on the same held-out cases →
+# one report. Everything lands in runs/quickstart (override with RUN=DIR;
 # CASES=N sets the held-out cases per condition).
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
@@ -43,7 +44,9 @@ inputs=("$run/eval/selector" "$run/eval/selector-oracle-planner")
 for n in 10 25 50; do
   "$bin" eval sim --baseline "fixed-$n-stop-head" --checkpoint "$run/train-stop-head" --conditions all \
       --cases "$cases" --out "$run/eval/fixed-$n-stop-head" > /dev/null
-  inputs+=("$run/eval/fixed-$n-stop-head")
+  "$bin" eval sim --baseline "fixed-$n-stop-head" --checkpoint "$run/train-stop-head" --planner oracle \
+      --conditions all --cases "$cases" --out "$run/eval/fixed-$n-stop-head-oracle-planner" > /dev/null
+  inputs+=("$run/eval/fixed-$n-stop-head" "$run/eval/fixed-$n-stop-head-oracle-planner")
 done
 for baseline in fixed-10-oracle fixed-25-oracle fixed-50-oracle expert; do
   "$bin" eval sim --baseline "$baseline" --conditions all --cases "$cases" --out "$run/eval/$baseline" > /dev/null

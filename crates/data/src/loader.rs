@@ -157,9 +157,21 @@ impl<'a> DecisionLoader<'a> {
                 let path = dataset.root().join(keys::STATS_PATH);
                 let stats = dataset.stats().ok_or_else(|| DataError::MissingFile { path: path.clone() })?;
                 Ok(Some(Normalizers {
-                    state: stats.feature(keys::OBS_STATE, &path)?.quantile_normalizer(),
-                    action: stats.feature(keys::ACTION, &path)?.quantile_normalizer(),
-                    environment: stats.0.get(keys::OBS_ENV_STATE).map(|f| f.quantile_normalizer()),
+                    state: stats.feature(keys::OBS_STATE, &path)?.checked_normalizer(
+                        dataset.state_dim(),
+                        &path,
+                        keys::OBS_STATE,
+                    )?,
+                    action: stats.feature(keys::ACTION, &path)?.checked_normalizer(
+                        dataset.action_dim(),
+                        &path,
+                        keys::ACTION,
+                    )?,
+                    environment: stats
+                        .0
+                        .get(keys::OBS_ENV_STATE)
+                        .map(|f| f.checked_normalizer(dataset.environment_dim(), &path, keys::OBS_ENV_STATE))
+                        .transpose()?,
                 }))
             })
             .collect::<Result<_>>()?;

@@ -10,28 +10,82 @@ use std::path::Path;
 pub const QUANTILE_EPSILON: f32 = 1e-6;
 
 /// Statistics of one feature, per dimension.
+///
+/// Read as LeRobot writes them: a camera feature's entries are nested per channel
+/// (`[3][1][1]`, broadcastable over height and width) and are flattened here; `count` is
+/// a one-element list or a bare number; the quantiles, which LeRobot writes only since
+/// 0.4, may be absent (empty here; [`FeatureStats::checked_normalizer`] then says so).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct FeatureStats {
     /// Minimum.
+    #[serde(deserialize_with = "flat::floats")]
     pub min: Vec<f64>,
     /// Maximum.
+    #[serde(deserialize_with = "flat::floats")]
     pub max: Vec<f64>,
     /// Mean.
+    #[serde(deserialize_with = "flat::floats")]
     pub mean: Vec<f64>,
     /// Population standard deviation.
+    #[serde(deserialize_with = "flat::floats")]
     pub std: Vec<f64>,
     /// Number of values (one entry, as LeRobot writes it).
+    #[serde(deserialize_with = "flat::counts")]
     pub count: Vec<u64>,
     /// 1st percentile.
+    #[serde(default, deserialize_with = "flat::floats")]
     pub q01: Vec<f64>,
     /// 10th percentile.
+    #[serde(default, deserialize_with = "flat::floats")]
     pub q10: Vec<f64>,
     /// Median.
+    #[serde(default, deserialize_with = "flat::floats")]
     pub q50: Vec<f64>,
     /// 90th percentile.
+    #[serde(default, deserialize_with = "flat::floats")]
     pub q90: Vec<f64>,
     /// 99th percentile.
+    #[serde(default, deserialize_with = "flat::floats")]
     pub q99: Vec<f64>,
+}
+
+/// Deserialisers that accept a number or arbitrarily nested lists of numbers, flattened in
+/// order.
+mod flat {
+    use serde::{Deserialize, Deserializer};
+
+    #[derive(Deserialize)]
+    #[serde(untagged)]
+    enum Nested {
+        Number(f64),
+        List(Vec<Nested>),
+    }
+
+    fn flatten(value: Nested, out: &mut Vec<f64>) {
+        match value {
+            Nested::Number(v) => out.push(v),
+            Nested::List(items) => items.into_iter().for_each(|item| flatten(item, out)),
+        }
+    }
+
+    pub fn floats<'de, D: Deserializer<'de>>(deserializer: D) -> Result<Vec<f64>, D::Error> {
+        let mut out = Vec::new();
+        flatten(Nested::deserialize(deserializer)?, &mut out);
+        Ok(out)
+    }
+
+    pub fn counts<'de, D: Deserializer<'de>>(deserializer: D) -> Result<Vec<u64>, D::Error> {
+        floats(deserializer)?
+            .into_iter()
+            .map(|v| {
+                if v >= 0.0 && v.fract() == 0.0 && v <= u64::MAX as f64 {
+                    Ok(v as u64)
+                } else {
+                    Err(serde::de::Error::custom(format!("count {v} is not a whole number ≥ 0")))
+                }
+            })
+            .collect()
+    }
 }
 
 impl FeatureStats {
@@ -68,6 +122,28 @@ impl FeatureStats {
             out.q99.push(quantile_sorted(&column, 0.99));
         }
         out
+    }
+
+    /// The quantile normaliser of this feature, checked: `q01` and `q99` present, with
+    /// `dim` entries each. `path` and `feature` name the source in the error.
+    pub fn checked_normalizer(&self, dim: usize, path: &Path, feature: &str) -> Result<QuantileNormalizer> {
+        if self.q01.is_empty() || self.q99.is_empty() {
+            return Err(DataError::invalid(
+                Origin::file(path).field(feature),
+                "no q01/q99 quantiles (LeRobot writes them since 0.4); recompute with `sparkvla dataset stats`",
+            ));
+        }
+        if self.q01.len() != dim || self.q99.len() != dim {
+            return Err(DataError::invalid(
+                Origin::file(path).field(feature),
+                format!(
+                    "q01/q99 have {}/{} entries for a feature of width {dim}",
+                    self.q01.len(),
+                    self.q99.len()
+                ),
+            ));
+        }
+        Ok(self.quantile_normalizer())
     }
 
     /// The quantile normaliser of this feature.
@@ -256,6 +332,42 @@ impl QuantileNormalizer {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// `meta/stats.json` as the `lerobot` package writes it: camera entries per channel as
+    /// `[3][1][1]`, `count` a one-element list, and (before 0.4) no quantiles.
+    const LEROBOT_STATS: &str = r#"{
+        "observation.images.front": {
+            "min": [[[0.0]], [[0.0]], [[0.0]]], "max": [[[1.0]], [[1.0]], [[1.0]]],
+            "mean": [[[0.5]], [[0.4]], [[0.3]]], "std": [[[0.2]], [[0.2]], [[0.1]]],
+            "count": [120],
+            "q01": [[[0.01]], [[0.02]], [[0.03]]], "q10": [[[0.1]], [[0.1]], [[0.1]]],
+            "q50": [[[0.5]], [[0.4]], [[0.3]]], "q90": [[[0.9]], [[0.9]], [[0.9]]],
+            "q99": [[[0.99]], [[0.98]], [[0.97]]]
+        },
+        "observation.state": {
+            "min": [-1.0, 0.0], "max": [1.0, 2.0], "mean": [0.0, 1.0], "std": [0.5, 0.5], "count": 120
+        },
+        "timestamp": {"min": [0.0], "max": [5.95], "mean": [2.975], "std": [1.73], "count": [120]}
+    }"#;
+
+    #[test]
+    fn statistics_in_every_layout_lerobot_writes_are_read() {
+        let stats: Stats = serde_json::from_str(LEROBOT_STATS).unwrap();
+        let camera = &stats.0["observation.images.front"];
+        assert_eq!(camera.mean, vec![0.5, 0.4, 0.3]);
+        assert_eq!(camera.q99, vec![0.99, 0.98, 0.97]);
+        assert_eq!(camera.count, vec![120]);
+        let state = &stats.0["observation.state"];
+        assert_eq!((state.count.clone(), state.q01.len()), (vec![120], 0));
+        let path = Path::new("meta/stats.json");
+        let message = state.checked_normalizer(2, path, "observation.state").unwrap_err().to_string();
+        assert!(message.contains("observation.state") && message.contains("q01"), "{message}");
+        let message = camera.checked_normalizer(2, path, "observation.images.front").unwrap_err().to_string();
+        assert!(message.contains("width 2"), "{message}");
+        assert_eq!(camera.checked_normalizer(3, path, "observation.images.front").unwrap().dim(), 3);
+        let bad = LEROBOT_STATS.replace("\"count\": 120", "\"count\": 1.5");
+        assert!(serde_json::from_str::<Stats>(&bad).unwrap_err().to_string().contains("count 1.5"));
+    }
 
     #[test]
     fn quantile_normalisation_maps_q01_q99_to_unit_interval_and_back() {

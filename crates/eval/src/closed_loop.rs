@@ -218,6 +218,7 @@ pub fn run_episode(
                     Choice::Prefix(n) => n,
                 },
                 done: subtask.done(&world),
+                focus_distance: Some(skill::focus_distance(subtask, &world) as f32),
                 softmax,
             });
             let run = match choice {

@@ -34,6 +34,15 @@ pub struct Cell {
     pub stop_correct: usize,
     /// Sum of chosen prefix lengths (non-STOP decisions).
     pub prefix_sum: usize,
+    /// Non-STOP decisions with the gripper farther than [`FAR_METRES`] from what the
+    /// subtask works towards, and the sum of their prefixes.
+    pub far_prefixes: usize,
+    /// See [`Cell::far_prefixes`].
+    pub far_prefix_sum: usize,
+    /// Non-STOP decisions within [`NEAR_METRES`], and the sum of their prefixes.
+    pub near_prefixes: usize,
+    /// See [`Cell::near_prefixes`].
+    pub near_prefix_sum: usize,
     /// Seconds spent deciding.
     pub decision_seconds: f64,
 }
@@ -54,6 +63,17 @@ impl Cell {
             self.stop_correct += usize::from(stop == d.done);
             if !stop {
                 self.prefix_sum += d.chosen;
+                match d.focus_distance {
+                    Some(m) if m > FAR_METRES => {
+                        self.far_prefixes += 1;
+                        self.far_prefix_sum += d.chosen;
+                    }
+                    Some(m) if m <= NEAR_METRES => {
+                        self.near_prefixes += 1;
+                        self.near_prefix_sum += d.chosen;
+                    }
+                    _ => {}
+                }
             }
         }
         self.decision_seconds += result.decision_seconds;
@@ -79,11 +99,24 @@ impl Cell {
         if prefixes == 0 { 0.0 } else { self.prefix_sum as f64 / prefixes as f64 }
     }
 
+    /// Mean prefix of non-STOP decisions far from and near what the subtask works towards
+    /// (the paper's Fig. 3: long prefixes in free space, short ones at contact); `None`
+    /// where no decision fell in the band.
+    pub fn far_near_prefix(&self) -> (Option<f64>, Option<f64>) {
+        let mean = |sum: usize, n: usize| (n > 0).then(|| sum as f64 / n as f64);
+        (mean(self.far_prefix_sum, self.far_prefixes), mean(self.near_prefix_sum, self.near_prefixes))
+    }
+
     /// Decisions per second of deciding time (`None` when too fast to time).
     pub fn decisions_per_second(&self) -> Option<f64> {
         (self.decision_seconds > 1e-6).then(|| self.decisions as f64 / self.decision_seconds)
     }
 }
+
+/// Beyond this distance (metres) the gripper is "far" from the subtask's object or target.
+pub const FAR_METRES: f32 = 0.15;
+/// Within this distance it is "near".
+pub const NEAR_METRES: f32 = 0.05;
 
 fn percent(part: usize, whole: usize) -> f64 {
     if whole == 0 { 0.0 } else { 100.0 * part as f64 / whole as f64 }
@@ -159,22 +192,32 @@ impl Report {
         );
         let _ = writeln!(
             w,
-            "| Policy | Subtasks reached | Decisions | Stop Acc. | Stop Prec. | Stop Rec. | Mean prefix | Decisions/s | Errors |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|"
+            "| Policy | Subtasks reached | Decisions | Stop Acc. | Stop Prec. | Stop Rec. | Mean prefix | Prefix far / near | Decisions/s | Errors |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"
         );
         for (policy, all) in &self.overall {
             let (accuracy, precision, recall) = all.stop_metrics();
             let rate = all.decisions_per_second().map_or_else(|| "–".to_string(), |r| format!("{r:.1}"));
+            let (far, near) = all.far_near_prefix();
+            let band = |m: Option<f64>| m.map_or_else(|| "–".to_string(), |m| format!("{m:.1}"));
             let _ = writeln!(
                 w,
-                "| {policy} | {:.1} % ({}/{}) | {} | {accuracy:.1} | {precision:.1} | {recall:.1} | {:.1} | {rate} | {} |",
+                "| {policy} | {:.1} % ({}/{}) | {} | {accuracy:.1} | {precision:.1} | {recall:.1} | {:.1} | {} / {} | {rate} | {} |",
                 percent(all.subtasks_reached, all.subtasks),
                 all.subtasks_reached,
                 all.subtasks,
                 all.decisions,
                 all.mean_prefix(),
+                band(far),
+                band(near),
                 all.errors
             );
         }
+        let _ = writeln!(
+            w,
+            "\nPrefix far / near: mean prefix of the decisions with the fingertips more than {:.0} cm from / within {:.0} cm of what the subtask works towards (its object or handle, then its target).",
+            FAR_METRES * 100.0,
+            NEAR_METRES * 100.0
+        );
         out
     }
 
@@ -280,7 +323,14 @@ mod tests {
         r.decisions = decisions
             .iter()
             .enumerate()
-            .map(|(i, &(chosen, done))| DecisionRecord { step: i, subtask: 0, chosen, done, softmax: None })
+            .map(|(i, &(chosen, done))| DecisionRecord {
+                step: i,
+                subtask: 0,
+                chosen,
+                done,
+                focus_distance: Some(if i == 0 { 0.3 } else { 0.01 }),
+                softmax: None,
+            })
             .collect();
         r
     }
@@ -303,7 +353,10 @@ mod tests {
         assert!((precision - 200.0 / 3.0).abs() < 1e-9);
         assert!((recall - 200.0 / 3.0).abs() < 1e-9);
         assert_eq!(all.mean_prefix(), 15.0);
+        // The first decision of each episode is 30 cm away, the others 1 cm.
+        assert_eq!(all.far_near_prefix(), (Some(10.0), Some(20.0)));
         let table = report.markdown();
+        assert!(table.contains("| 15.0 | 10.0 / 20.0 |"), "{table}");
         // A timeline needs every decision's softmax, and a chosen candidate inside it.
         let mut timeline = episode(Condition::Ideal, true, &[(1, false), (0, true)]);
         assert!(timeline_svg(&timeline).is_none());

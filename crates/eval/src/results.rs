@@ -35,6 +35,10 @@ pub struct DecisionRecord {
     pub chosen: usize,
     /// Whether the subtask's goal predicate held at the decision (the stop ground truth).
     pub done: bool,
+    /// Metres from the fingertip point to what the subtask works towards now (its object
+    /// or handle, then its target), for the Fig. 3 pattern.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub focus_distance: Option<f32>,
     /// The selector's softmax over `[STOP, 1..H]`, for the timeline episodes.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub softmax: Option<Vec<f32>>,

@@ -30,6 +30,33 @@ pub fn act(subtask: &Subtask, world: &World) -> [f32; ACTION_DIM] {
     }
 }
 
+/// Where the gripper works towards now for `subtask`: the object (or drawer handle) until it
+/// holds it, then the place (or the handle's goal). Its distance from the fingertip point is
+/// the "far from / near the command's object or target" of the paper's Fig. 3.
+pub fn focus(subtask: &Subtask, world: &World) -> [f64; 3] {
+    match *subtask {
+        Subtask::Put { object, place } => match world.held {
+            Some(Grip::Object(i)) if i == object => match place {
+                Place::Compartment(c) => scene::compartment_centre(c),
+                Place::Drawer(d) => scene::drawer_centre(d, world.drawers[d]),
+            },
+            _ => world.objects[object],
+        },
+        Subtask::Open(d) | Subtask::Close(d) => {
+            let goal = if matches!(subtask, Subtask::Open(_)) { DRAWER_TRAVEL } else { 0.0 };
+            match world.held {
+                Some(Grip::Handle(h)) if h == d => scene::handle_position(d, goal),
+                _ => scene::handle_position(d, world.drawers[d]),
+            }
+        }
+    }
+}
+
+/// Distance in metres from the fingertip point to [`focus`].
+pub fn focus_distance(subtask: &Subtask, world: &World) -> f64 {
+    distance(world.grasp_point(), focus(subtask, world))
+}
+
 fn put(world: &World, object: usize, place: Place) -> [f32; ACTION_DIM] {
     let hand = world.hand;
     match world.held {

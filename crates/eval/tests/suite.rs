@@ -160,3 +160,22 @@ fn collected_demonstrations_mark_each_goal_and_rollouts_include_mistakes() {
     let rollouts = collect(&dir.path().join("rollouts"), &options, &|| {}).unwrap();
     assert!(rollouts.segments_done < rollouts.segments, "frequent early stops leave subtasks unfinished");
 }
+
+#[test]
+fn decisions_record_how_far_the_gripper_is_from_what_the_subtask_works_towards() {
+    let mut sim = Sim::new(32, true).unwrap();
+    let config = SuiteConfig::default();
+    let result =
+        run_episode(&mut sim, &policy(Baseline::Expert), &key(Condition::Ideal, 0), &config, false).unwrap();
+    let distances: Vec<f32> = result.decisions.iter().map(|d| d.focus_distance.expect("recorded")).collect();
+    // The expert starts at home, away from everything, and ends each subtask at its target.
+    assert!(distances[0] > sparkvla_eval::report::NEAR_METRES, "{distances:?}");
+    assert!(distances.iter().any(|&m| m <= sparkvla_eval::report::NEAR_METRES), "{distances:?}");
+    // Before the grasp the focus is the object itself, after it the place.
+    let task = Task::generate(Family::Restock, Split::Test.seed(Family::Restock, 0));
+    sim.reset(&task.layout);
+    let world = sim.world();
+    let put = task.subtasks.iter().find(|s| s.related_object().is_some()).expect("restock puts something");
+    let object = put.related_object().unwrap();
+    assert_eq!(skill::focus(put, &world), world.objects[object]);
+}

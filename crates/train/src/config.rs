@@ -609,9 +609,9 @@ mod tests {
     #[test]
     fn overrides_reach_nested_keys() {
         let config =
-            load(&["train.selector.steps=70", "train.selector.lr.heads=0.001", "train.run_dir=runs/x"])
+            load(&["train.selector.steps=170", "train.selector.lr.heads=0.001", "train.run_dir=runs/x"])
                 .unwrap();
-        assert_eq!(config.train.selector.optimization.steps, 70);
+        assert_eq!(config.train.selector.optimization.steps, 170);
         assert_eq!(config.train.selector.lr.heads, 0.001);
         assert_eq!(config.train.run_dir, PathBuf::from("runs/x"));
     }
