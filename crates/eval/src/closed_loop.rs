@@ -108,10 +108,12 @@ pub struct Policy {
 
 impl Policy {
     /// The policy's name in results: the baseline, with the planner where it is the oracle
-    /// for a learned policy.
+    /// for a learned policy (so runs with either planner merge into one report).
     pub fn name(&self) -> String {
         match (&self.baseline, self.planner) {
-            (Baseline::Selector, PlannerChoice::Oracle) => "selector+oracle-planner".into(),
+            (baseline @ (Baseline::Selector | Baseline::FixedStopHead(_)), PlannerChoice::Oracle) => {
+                format!("{}+oracle-planner", baseline.name())
+            }
             (baseline, _) => baseline.name(),
         }
     }

@@ -179,3 +179,17 @@ fn decisions_record_how_far_the_gripper_is_from_what_the_subtask_works_towards()
     let object = put.related_object().unwrap();
     assert_eq!(skill::focus(put, &world), world.objects[object]);
 }
+
+#[test]
+fn learned_policies_run_with_the_oracles_commands_are_named_apart() {
+    let named = |baseline, planner| Policy { baseline, planner, models: None, horizon: 50 }.name();
+    assert_eq!(named(Baseline::Selector, PlannerChoice::Oracle), "selector+oracle-planner");
+    assert_eq!(named(Baseline::Selector, PlannerChoice::Trained), "selector");
+    // The stop heads too: with one name, `eval merge` refused the two runs as conflicting.
+    assert_eq!(
+        named(Baseline::FixedStopHead(10), PlannerChoice::Oracle),
+        "fixed-10-stop-head+oracle-planner"
+    );
+    assert_eq!(named(Baseline::FixedStopHead(10), PlannerChoice::Trained), "fixed-10-stop-head");
+    assert_eq!(named(Baseline::FixedOracle(10), PlannerChoice::Oracle), "fixed-10-oracle");
+}
