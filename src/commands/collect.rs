@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use anyhow::{Context, bail};
 use clap::{Args, ValueEnum};
 use sparkvla_data::RecordKind;
+use sparkvla_data::labels::LabelConfig;
 use sparkvla_eval::collect::{CollectOptions, collect};
 use sparkvla_eval::config::SuiteConfig;
 use sparkvla_eval::task::Split;
@@ -38,6 +39,11 @@ pub struct CollectArgs {
     /// Parallel episodes (default: all cores).
     #[arg(long)]
     workers: Option<usize>,
+    /// The label configuration the episodes will be built with (`labels build --config`):
+    /// the executor's proposals are recorded for its horizon at its decision frames
+    /// (default: the paper's values, as in configs/labels.toml).
+    #[arg(long, value_name = "LABELS_TOML")]
+    labels_config: Option<PathBuf>,
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -63,6 +69,10 @@ pub fn run(args: CollectArgs) -> anyhow::Result<()> {
         image_size: args.image_size,
         workers: args.workers.unwrap_or_else(crate::commands::cores),
         suite,
+        labels: match &args.labels_config {
+            Some(path) => LabelConfig::from_file(path)?,
+            None => LabelConfig::default(),
+        },
     };
     let bar = progress::bar(args.episodes as u64, "collecting", "episodes");
     let summary = collect(&args.out, &options, &|| bar.inc(1))

@@ -34,3 +34,5 @@ pub const EPISODES_JSONL_PATH: &str = "meta/episodes.jsonl";
 pub const EPISODES_DIR: &str = "meta/episodes";
 /// The project's subtask-annotation sidecar.
 pub const SEGMENTS_PATH: &str = "meta/segments.parquet";
+/// The executor's proposed chunks, a sidecar `collect` writes (not part of LeRobot's layout).
+pub const PROPOSALS_PATH: &str = "meta/proposals.parquet";

@@ -17,6 +17,7 @@ pub mod labels;
 pub mod lerobot;
 pub mod loader;
 mod parquet_io;
+pub mod proposals;
 pub mod record;
 pub mod sampler;
 pub mod segments;

@@ -3,15 +3,18 @@
 //!
 //! Shapes, with `H` the horizon, `d_a` / `d_s` the action / state widths, `C` cameras:
 //! `chunk [H, d_a]` (zero past the record's end, see `chunk_valid [H]`), `state [d_s]`,
-//! `images [C]` of `[h, w, 3]` RGB8.
+//! `images [C]` of `[h, w, 3]` RGB8. The chunk is the recorded actions or the executor's
+//! proposal for the sample's command ([`ChunkSource`]).
 
 use crate::error::{DataError, Origin, Result, collect_in_order};
 use crate::ids::{DatasetIndex, EpisodeIndex, SampleId};
 use crate::keys;
 use crate::labels::{DecisionSampleRef, LabelConfig, LabelSet, Priorities};
 use crate::lerobot::{Dataset, EpisodeFrames};
+use crate::proposals::ProposalTable;
 use crate::stats::{NormStats, QuantileNormalizer};
 use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
@@ -68,6 +71,18 @@ pub struct DecisionSample {
     pub onset: OnsetFrame,
 }
 
+/// Where a sample's chunk `a_t … a_{t+H−1}` comes from.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ChunkSource {
+    /// The recorded actions from `t` on (after a boundary: the next subtask's).
+    #[default]
+    Recorded,
+    /// What the executor proposed at `t` for the sample's own command
+    /// (`meta/proposals.parquet`), as the policy sees it in the loop.
+    Proposal,
+}
+
 /// Options of [`DecisionLoader`].
 #[derive(Clone, Debug, PartialEq)]
 pub struct LoaderConfig {
@@ -80,11 +95,19 @@ pub struct LoaderConfig {
     pub decode_images: bool,
     /// Episodes of numeric data kept in memory. Default 256.
     pub episode_cache: usize,
+    /// Where chunks come from. Default recorded.
+    pub chunk: ChunkSource,
 }
 
 impl Default for LoaderConfig {
     fn default() -> Self {
-        Self { normalize: true, shared_stats: None, decode_images: true, episode_cache: 256 }
+        Self {
+            normalize: true,
+            shared_stats: None,
+            decode_images: true,
+            episode_cache: 256,
+            chunk: ChunkSource::Recorded,
+        }
     }
 }
 
@@ -100,6 +123,8 @@ pub struct DecisionLoader<'a> {
     labels: &'a LabelSet,
     config: LoaderConfig,
     normalizers: Vec<Option<Normalizers>>,
+    /// Per dataset, with [`ChunkSource::Proposal`].
+    proposals: Vec<ProposalTable>,
     cache: Mutex<HashMap<(DatasetIndex, EpisodeIndex), Arc<EpisodeFrames>>>,
 }
 
@@ -175,7 +200,14 @@ impl<'a> DecisionLoader<'a> {
                 }))
             })
             .collect::<Result<_>>()?;
-        Ok(Self { datasets, labels, config, normalizers, cache: Mutex::new(HashMap::new()) })
+        let proposals = match config.chunk {
+            ChunkSource::Recorded => Vec::new(),
+            ChunkSource::Proposal => datasets
+                .iter()
+                .map(|dataset| proposal_table(dataset, labels.manifest.config.horizon))
+                .collect::<Result<_>>()?,
+        };
+        Ok(Self { datasets, labels, config, normalizers, proposals, cache: Mutex::new(HashMap::new()) })
     }
 
     /// The label configuration (horizon, jitter) of the label set.
@@ -230,11 +262,31 @@ impl<'a> DecisionLoader<'a> {
         }
         let da = frames.action_dim;
         let mut chunk = vec![0.0; h * da];
-        let mut chunk_valid = vec![false; h];
-        for n in 0..h {
-            if t + n < frames.len() {
-                chunk[n * da..(n + 1) * da].copy_from_slice(frames.action_at(t + n));
-                chunk_valid[n] = true;
+        // Validity follows the recording either way: the labels rank only prefixes that end
+        // inside it.
+        let chunk_valid: Vec<bool> = (0..h).map(|n| t + n < frames.len()).collect();
+        match self.config.chunk {
+            ChunkSource::Recorded => {
+                for n in (0..h).filter(|&n| chunk_valid[n]) {
+                    chunk[n * da..(n + 1) * da].copy_from_slice(frames.action_at(t + n));
+                }
+            }
+            ChunkSource::Proposal => {
+                let table = &self.proposals[sample.dataset_index.get() as usize];
+                let proposed = table
+                    .get(sample.episode_index.get(), sample.segment_index.get(), sample.t)
+                    .ok_or_else(|| {
+                        DataError::invalid(
+                            Origin::file(dataset.root().join(keys::PROPOSALS_PATH)).episode(sample.episode_index),
+                            format!(
+                                "no chunk for segment {} at frame {} ({}): the proposals were recorded for other decision frames than these labels have; collect again with the labels' configuration",
+                                sample.segment_index.get(),
+                                sample.t,
+                                sample.sample_id
+                            ),
+                        )
+                    })?;
+                chunk.copy_from_slice(proposed);
             }
         }
         let onset_frame = sample.onset_frame as usize;
@@ -300,6 +352,29 @@ impl<'a> DecisionLoader<'a> {
             onset: OnsetFrame { frame: sample.onset_frame, state: onset_state, images: onset_images },
         })
     }
+}
+
+/// The proposals of `dataset`, checked to hold chunks of `horizon` actions.
+fn proposal_table(dataset: &Dataset, horizon: usize) -> Result<ProposalTable> {
+    let path = dataset.root().join(keys::PROPOSALS_PATH);
+    let table = dataset.proposals()?.ok_or_else(|| {
+        DataError::invalid(
+            Origin::file(&path),
+            "missing: chunks from the executor's proposals need a dataset that records them (`sparkvla collect` does); train on the recorded chunks instead",
+        )
+    })?;
+    let expected = horizon * dataset.action_dim();
+    if table.width() != expected {
+        return Err(DataError::invalid(
+            Origin::file(&path).field("actions"),
+            format!(
+                "chunks of {} values, the labels' horizon {horizon} × {} actions needs {expected}",
+                table.width(),
+                dataset.action_dim()
+            ),
+        ));
+    }
+    Ok(table)
 }
 
 /// Decodes PNG bytes into RGB8.

@@ -193,7 +193,16 @@ pub fn episode(config: &SynthConfig, index: usize) -> Result<Episode> {
         images.push(frames);
     }
     let task = segments.iter().map(|s| s.command.as_str()).collect::<Vec<_>>().join(", then ");
-    Ok(Episode { task, state, action, environment_state: Vec::new(), images, segments, kind: Some(kind) })
+    Ok(Episode {
+        task,
+        state,
+        action,
+        environment_state: Vec::new(),
+        images,
+        segments,
+        kind: Some(kind),
+        proposals: Vec::new(),
+    })
 }
 
 /// What one synthetic frame shows.

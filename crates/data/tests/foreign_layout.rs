@@ -5,7 +5,7 @@ mod common;
 
 use common::{ACTION_DIM, CAMERA, ForeignEpisode, STATE_DIM, action_value, state_value, write_v3, write_v21};
 use sparkvla_data::labels::{LabelBuilder, LabelConfig, LabelSet};
-use sparkvla_data::loader::{DecisionLoader, LoaderConfig};
+use sparkvla_data::loader::{ChunkSource, DecisionLoader, LoaderConfig};
 use sparkvla_data::{Dataset, EpisodeIndex, SampleId};
 
 fn episodes() -> Vec<ForeignEpisode> {
@@ -60,6 +60,15 @@ fn check_dataset(dataset: &Dataset) {
     assert!(sample.chunk[14 * ACTION_DIM..].iter().all(|v| *v == 0.0));
     assert_eq!(sample.labels.valid.iter().filter(|v| **v).count(), 15);
     assert_eq!(sample.images[0].rgb[0], (31 + 11) as u8);
+    // A dataset from elsewhere records no executor proposals: asking for them says so.
+    let message = DecisionLoader::new(
+        std::slice::from_ref(dataset),
+        &labels,
+        LoaderConfig { normalize: false, chunk: ChunkSource::Proposal, ..LoaderConfig::default() },
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(message.contains("meta/proposals.parquet") && message.contains("missing"), "{message}");
 }
 
 #[test]

@@ -7,6 +7,11 @@
 //! Rollouts are the noisy executor run in fixed prefixes, moved on by an oracle that stops
 //! late or early at the configured rates, so the pool holds late stops, undone goals and
 //! failed subtasks (`τ` absent).
+//!
+//! Beside the actions taken, each episode records what a second executor (same noise, its
+//! own draws) proposes for each segment's command at every frame where that segment has
+//! decision samples under the given label configuration (`meta/proposals.parquet`): the
+//! chunks the selector scores in the loop, for `train.selector.chunk = "proposal"`.
 
 use crate::config::SuiteConfig;
 use crate::error::{EvalError, Result};
@@ -17,8 +22,10 @@ use crate::skill;
 use crate::task::{Family, Split, Task};
 use crate::workers;
 use sparkvla_data::RecordKind;
+use sparkvla_data::labels::{LabelConfig, decision_range};
 use sparkvla_data::lerobot::{CameraSpec, DatasetSpec, DatasetWriter, Episode, SegmentSpec};
 use sparkvla_data::loader::encode_png;
+use sparkvla_data::proposals::Proposal;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -40,6 +47,9 @@ pub struct CollectOptions {
     pub workers: usize,
     /// The suite settings.
     pub suite: SuiteConfig,
+    /// The labels these episodes will be built into: proposals are recorded for their
+    /// horizon at their decision frames.
+    pub labels: LabelConfig,
 }
 
 /// What a collection wrote.
@@ -138,6 +148,7 @@ struct Recorder {
     action: Vec<f32>,
     environment: Vec<f32>,
     images: [Vec<Vec<u8>>; 2],
+    proposals: Vec<Proposal>,
 }
 
 impl Recorder {
@@ -159,7 +170,8 @@ impl Recorder {
         (self.action.len() / ACTION_DIM) as i64
     }
 
-    fn finish(self, task: &Task, segments: Vec<SegmentSpec>, kind: RecordKind) -> Episode {
+    fn finish(mut self, task: &Task, segments: Vec<SegmentSpec>, kind: RecordKind) -> Episode {
+        self.proposals.retain(|p| (p.segment as usize) < segments.len());
         Episode {
             task: task.instruction.clone(),
             state: self.state,
@@ -168,6 +180,58 @@ impl Recorder {
             images: self.images.into(),
             segments,
             kind: Some(kind),
+            proposals: self.proposals,
+        }
+    }
+}
+
+/// What the executor proposes for each segment's command at the frames where that segment
+/// has decision samples. Its own executor and draws, so an episode records the same
+/// actions whether or not its proposals are recorded.
+struct Proposer<'a> {
+    executor: ScriptedExecutor,
+    labels: &'a LabelConfig,
+}
+
+/// The subtask being recorded: its command, onset and boundary if reached.
+struct Running<'a> {
+    command: &'a str,
+    onset: i64,
+    tau: Option<i64>,
+}
+
+impl Proposer<'_> {
+    /// Proposals at the frame about to be recorded, for the finished segments whose
+    /// decision range reaches it and for the running one (whose range ends at a boundary
+    /// it may not have reached yet).
+    fn propose(
+        &mut self,
+        recorder: &mut Recorder,
+        done: &[SegmentSpec],
+        running: Option<Running<'_>>,
+        observation: &Observation,
+        world: &World,
+    ) {
+        let t = recorder.len();
+        let reaches = |onset: i64, tau: Option<i64>| t <= decision_range(i64::MAX, onset, tau, self.labels).1;
+        let mut wanted: Vec<(usize, &str)> = done
+            .iter()
+            .enumerate()
+            .filter(|(_, s)| reaches(s.onset, s.tau))
+            .map(|(k, s)| (k, s.command.as_str()))
+            .collect();
+        if let Some(running) = running
+            && running.tau.is_none_or(|tau| reaches(running.onset, Some(tau)))
+        {
+            wanted.push((done.len(), running.command));
+        }
+        for (segment, command) in wanted {
+            let chunk = self.executor.propose(command, observation, world, self.labels.horizon);
+            recorder.proposals.push(Proposal {
+                segment: segment as i64,
+                frame: t,
+                actions: chunk.into_iter().flatten().collect(),
+            });
         }
     }
 }
@@ -181,6 +245,10 @@ fn record(sim: &mut Sim, options: &CollectOptions, i: usize) -> Result<Option<Ep
     let mut recorder = Recorder::default();
     let mut segments = Vec::with_capacity(task.subtasks.len());
     let mut onset = 0;
+    let mut proposer = Proposer {
+        executor: ScriptedExecutor::new(options.suite.executor, seed ^ 0x9e37_79b9_7f4a_7c15),
+        labels: &options.labels,
+    };
     match options.kind {
         RecordKind::Demo => {
             for subtask in &task.subtasks {
@@ -192,6 +260,9 @@ fn record(sim: &mut Sim, options: &CollectOptions, i: usize) -> Result<Option<Ep
                     let observation = sim.observe()?;
                     let world = sim.world();
                     let action = skill::act(subtask, &world);
+                    let command = subtask.command();
+                    let running = Running { command: &command, onset, tau: None };
+                    proposer.propose(&mut recorder, &segments, Some(running), &observation, &world);
                     recorder.frame(&observation, &world, &action)?;
                     sim.step(&action);
                 }
@@ -205,6 +276,7 @@ fn record(sim: &mut Sim, options: &CollectOptions, i: usize) -> Result<Option<Ep
             let prefix = config.prefixes[rng.index(config.prefixes.len())];
             let mut executor = ScriptedExecutor::new(options.suite.executor, seed ^ 0x7011);
             for subtask in &task.subtasks {
+                let command = subtask.command();
                 let mut tau = None;
                 loop {
                     let world = sim.world();
@@ -219,13 +291,15 @@ fn record(sim: &mut Sim, options: &CollectOptions, i: usize) -> Result<Option<Ep
                         break;
                     }
                     let observation = sim.observe()?;
-                    let chunk = executor.propose(&subtask.command(), &observation, &world, prefix);
+                    let chunk = executor.propose(&command, &observation, &world, prefix);
                     for (step, action) in chunk.iter().enumerate() {
                         let observation = if step == 0 { observation.clone() } else { sim.observe()? };
                         let world = sim.world();
                         if tau.is_none() && subtask.done(&world) {
                             tau = Some(recorder.len());
                         }
+                        let running = Running { command: &command, onset, tau };
+                        proposer.propose(&mut recorder, &segments, Some(running), &observation, &world);
                         recorder.frame(&observation, &world, action)?;
                         sim.step(action);
                         if recorder.len() as usize >= horizon {
@@ -233,7 +307,7 @@ fn record(sim: &mut Sim, options: &CollectOptions, i: usize) -> Result<Option<Ep
                         }
                     }
                 }
-                segments.push(SegmentSpec { command: subtask.command(), onset, tau });
+                segments.push(SegmentSpec { command, onset, tau });
                 if recorder.len() as usize >= horizon {
                     break;
                 }
@@ -245,7 +319,9 @@ fn record(sim: &mut Sim, options: &CollectOptions, i: usize) -> Result<Option<Ep
     let withdraw = [0.0, 0.0, 1.0, 0.0, 0.0, 0.0, -1.0];
     for _ in 0..options.suite.settle_frames.max(1) {
         let observation = sim.observe()?;
-        recorder.frame(&observation, &sim.world(), &withdraw)?;
+        let world = sim.world();
+        proposer.propose(&mut recorder, &segments, None, &observation, &world);
+        recorder.frame(&observation, &world, &withdraw)?;
         sim.step(&withdraw);
     }
     // A segment must start inside the recording; one that would start at its end is cut.

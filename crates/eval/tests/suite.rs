@@ -2,6 +2,9 @@
 //! perturbs as specified, grasps and drawers behave, and collection writes datasets whose
 //! segment boundaries are the goal predicates.
 
+use sparkvla_data::SampleId;
+use sparkvla_data::labels::{LabelBuilder, LabelConfig, LabelSet};
+use sparkvla_data::loader::{ChunkSource, DecisionLoader, LoaderConfig};
 use sparkvla_eval::closed_loop::{Baseline, PlannerChoice, Policy, run_episode};
 use sparkvla_eval::collect::{CollectOptions, collect};
 use sparkvla_eval::condition::{Condition, RANDOMIZATION_DELAY, RANDOMIZATION_SHIFT};
@@ -149,6 +152,7 @@ fn collected_demonstrations_mark_each_goal_and_rollouts_include_mistakes() {
         image_size: 32,
         workers: 2,
         suite: SuiteConfig::default(),
+        labels: LabelConfig::default(),
     };
     let summary = collect(&dir.path().join("demos"), &options, &|| {}).unwrap();
     assert_eq!(summary.episodes, 4);
@@ -159,6 +163,34 @@ fn collected_demonstrations_mark_each_goal_and_rollouts_include_mistakes() {
     options.suite.rollout.stop_when_not_done = 0.5;
     let rollouts = collect(&dir.path().join("rollouts"), &options, &|| {}).unwrap();
     assert!(rollouts.segments_done < rollouts.segments, "frequent early stops leave subtasks unfinished");
+
+    // Every decision sample has the executor's proposal for its own command.
+    let datasets: Vec<_> = ["demos", "rollouts"]
+        .iter()
+        .map(|name| sparkvla_data::Dataset::open(dir.path().join(name)).unwrap())
+        .collect();
+    let config = LabelConfig::default();
+    let report = LabelBuilder::new(&config).build(&datasets).unwrap();
+    let labels = LabelSet::from_build(report, &config, &datasets, &["demos".into(), "rollouts".into()]);
+    let raw =
+        |chunk| LoaderConfig { normalize: false, decode_images: false, chunk, ..LoaderConfig::default() };
+    let proposed = DecisionLoader::new(&datasets, &labels, raw(ChunkSource::Proposal)).unwrap();
+    let recorded = DecisionLoader::new(&datasets, &labels, raw(ChunkSource::Recorded)).unwrap();
+    let draws: Vec<_> = labels.table.sample_id.iter().map(|&id| (SampleId(id), 0)).collect();
+    let (proposed, recorded) = (proposed.load(&draws).unwrap(), recorded.load(&draws).unwrap());
+    // After a demonstration's boundary the recorded actions are the next subtask's; the
+    // proposal is still for the finished one.
+    let after: Vec<_> = proposed
+        .iter()
+        .zip(&recorded)
+        .filter(|(p, _)| {
+            p.sample.dataset_index.get() == 0 && p.sample.tau_frame.is_some_and(|tau| p.sample.t > tau + 5)
+        })
+        .collect();
+    assert!(!after.is_empty());
+    let differ = after.iter().filter(|(p, r)| p.chunk != r.chunk).count();
+    assert!(differ * 10 >= after.len() * 9, "{differ} of {} post-boundary chunks differ", after.len());
+    assert!(proposed.iter().all(|p| p.chunk.len() == config.horizon * sparkvla_eval::sim::ACTION_DIM));
 }
 
 #[test]

@@ -12,6 +12,8 @@ use sparkvla_model::ModelPreset;
 use sparkvla_model::device::DeviceKind;
 use sparkvla_model::preset::unknown_key;
 
+use sparkvla_data::loader::ChunkSource;
+
 use crate::error::{Result, TrainError};
 
 /// A whole run configuration.
@@ -201,6 +203,9 @@ pub struct SelectorPhase {
     /// recorded simulator state as one more context token. It bounds what the features
     /// could reach; `eval sim` refuses it.
     pub privileged: bool,
+    /// The chunk each sample is scored on: the recorded actions, or what the executor
+    /// proposed at that frame for the sample's command (datasets that record proposals).
+    pub chunk: ChunkSource,
 }
 
 /// The selector phase's objective.
@@ -365,6 +370,7 @@ impl RunConfig {
                     vision: SelectorVision::Frozen,
                     objective: SelectorObjective::Unified,
                     privileged: false,
+                    chunk: ChunkSource::Recorded,
                 },
             },
         }

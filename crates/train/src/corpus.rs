@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use sparkvla_data::Dataset;
 use sparkvla_data::SampleId;
 use sparkvla_data::labels::{LabelSet, Priorities};
-use sparkvla_data::loader::{DecisionLoader, DecisionSample, LoaderConfig};
+use sparkvla_data::loader::{ChunkSource, DecisionLoader, DecisionSample, LoaderConfig};
 use sparkvla_data::stats::NormStats;
 use sparkvla_model::ModelPreset;
 
@@ -85,12 +85,17 @@ impl Corpus {
         Ok(Self { dir: dir.to_owned(), labels, datasets, stats: None })
     }
 
-    /// A loader over the corpus.
-    pub fn loader(&self, episode_cache: usize) -> Result<DecisionLoader<'_>> {
+    /// A loader over the corpus, its chunks from `chunk`.
+    pub fn loader(&self, episode_cache: usize, chunk: ChunkSource) -> Result<DecisionLoader<'_>> {
         Ok(DecisionLoader::new(
             &self.datasets,
             &self.labels,
-            LoaderConfig { episode_cache, shared_stats: self.stats.clone(), ..LoaderConfig::default() },
+            LoaderConfig {
+                episode_cache,
+                shared_stats: self.stats.clone(),
+                chunk,
+                ..LoaderConfig::default()
+            },
         )?)
     }
 

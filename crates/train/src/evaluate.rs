@@ -13,6 +13,7 @@ use crate::config::{Phase, RunConfig};
 use crate::corpus::Corpus;
 use crate::diagnostics::Diagnostics;
 use crate::error::{Result, TrainError};
+use crate::generation::{GenerationReport, generate_commands};
 use crate::offline::OfflineMetrics;
 use crate::phases::{AnchorSources, PlannerSource, evaluate_selector, selector_structure};
 use crate::plot::Histogram;
@@ -33,19 +34,22 @@ pub struct OfflineReport {
     pub loss: f64,
     /// Where the pruning looks and whether the command is read.
     pub diagnostics: Diagnostics,
+    /// The frozen planner's greedy commands on the same labels.
+    pub planner: GenerationReport,
 }
 
 impl OfflineReport {
     /// The report as Markdown.
     pub fn markdown(&self) -> String {
         format!(
-            "# Offline evaluation\n\ncheckpoint `{}` (step {}), labels `{}`, annotated boundaries (Δ = 0)\n\n{}| loss | {:.4} |\n\n## Diagnostics\n\n{}",
+            "# Offline evaluation\n\ncheckpoint `{}` (step {}), labels `{}`, annotated boundaries (Δ = 0)\n\n{}| loss | {:.4} |\n\n## Diagnostics\n\n{}\n## Planner\n\n{}",
             self.checkpoint.display(),
             self.step,
             self.labels.display(),
             self.metrics.markdown(),
             self.loss,
-            self.diagnostics.markdown()
+            self.diagnostics.markdown(),
+            self.planner.markdown()
         )
     }
 
@@ -107,6 +111,15 @@ pub fn evaluate_offline(
         |n| progress(n, total),
     )?;
     let diagnostics = diagnostics.expect("asked for");
+    let planner = generate_commands(
+        &planner,
+        &corpus,
+        &planner_source.tokenizer,
+        &config.model,
+        config.data.episode_cache,
+        device,
+        |_| {},
+    )?;
     Ok(OfflineReport {
         checkpoint: dir,
         step: state.step,
@@ -114,5 +127,6 @@ pub fn evaluate_offline(
         metrics,
         loss,
         diagnostics,
+        planner,
     })
 }

@@ -8,6 +8,7 @@
 //! - [`checkpoint`]: atomic checkpoints and the `last` pointer.
 //! - [`metrics`], [`plot`]: `metrics.jsonl`, loss curves and histograms as SVG.
 //! - [`offline`], [`evaluate`]: offline selector metrics on held-out labels.
+//! - [`generation`]: the planner's greedy commands against the annotated ones.
 //! - [`batch`], [`corpus`]: samples to tensors; labels with their datasets.
 
 pub mod batch;
@@ -17,6 +18,7 @@ pub mod corpus;
 pub mod diagnostics;
 pub mod error;
 pub mod evaluate;
+pub mod generation;
 pub mod loss;
 pub mod metrics;
 pub mod offline;

@@ -10,7 +10,7 @@ use burn::optim::lr_scheduler::module_lr_scheduler::ModuleLearningRate;
 use burn::tensor::activation::log_softmax;
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 use sparkvla_data::SampleId;
-use sparkvla_data::loader::DecisionSample;
+use sparkvla_data::loader::{ChunkSource, DecisionSample};
 use sparkvla_model::context::Commands;
 use sparkvla_model::planner::{Planner, PlannerConfig};
 use sparkvla_model::tokenizer::CommandTokenizer;
@@ -23,6 +23,7 @@ use crate::config::{Phase, PlannerMode, RunConfig, SelectorObjective, SelectorVi
 use crate::corpus::{Corpus, unjittered};
 use crate::diagnostics::{Diagnostics, DiagnosticsAccumulator, stop_margin};
 use crate::error::{Result, TrainError};
+use crate::generation::{generate_commands, segment_onsets};
 use crate::loss::{SelectorTargets, selector_loss, stop_head_loss};
 use crate::offline::{OfflineAccumulator, OfflineMetrics};
 use crate::optim::{selector_rates, stable_param_ids};
@@ -144,7 +145,7 @@ impl PhaseModel for PlannerPhaseModel<'_> {
     fn validate(&self, model: &Planner, device: &Device) -> Result<Option<Metrics>> {
         let Some((corpus, ids)) = &self.validation else { return Ok(None) };
         let device = device.clone().inner();
-        let loader = corpus.loader(self.config.data.episode_cache)?;
+        let loader = corpus.loader(self.config.data.episode_cache, ChunkSource::Recorded)?;
         let (mut loss, mut accuracy, mut exact, mut rows) = (0.0, 0.0, 0usize, 0usize);
         for_each_batch(&loader, ids, self.batch, |samples| {
             let n = samples.len();
@@ -161,6 +162,17 @@ impl PhaseModel for PlannerPhaseModel<'_> {
         metrics.insert("token_accuracy".into(), (accuracy / rows).into());
         metrics.insert("command_exact_match".into(), (exact as f64 / rows).into());
         metrics.insert("samples".into(), (rows as u64).into());
+        // What the loop executes: greedy commands, once per held-out segment.
+        let generated = generate_commands(
+            model,
+            corpus,
+            self.tokenizer,
+            &self.config.model,
+            self.config.data.episode_cache,
+            &device,
+            |_| {},
+        )?;
+        metrics.insert("command_generated_exact".into(), generated.exact_match.into());
         Ok(Some(metrics))
     }
 
@@ -191,15 +203,8 @@ impl AnchorSources {
         episode_cache: usize,
         device: &Device,
     ) -> Result<Self> {
-        let table = &corpus.labels.table;
-        let mut firsts: HashMap<(u32, i64, i64), SampleId> = HashMap::new();
-        for row in 0..table.len() {
-            let key = (table.dataset_index[row], table.episode_index[row], table.segment_index[row]);
-            firsts.entry(key).or_insert(SampleId(table.sample_id[row]));
-        }
-        let mut ids: Vec<SampleId> = firsts.into_values().collect();
-        ids.sort_unstable_by_key(|id| id.0);
-        let loader = corpus.loader(episode_cache)?;
+        let ids = segment_onsets(corpus);
+        let loader = corpus.loader(episode_cache, ChunkSource::Recorded)?;
         let width = preset.backbone.hidden_size;
         let mut by_segment = HashMap::new();
         for_each_batch(&loader, &ids, batch, |samples| {
@@ -429,7 +434,7 @@ pub fn evaluate_selector(
     diagnose: bool,
     mut progress: impl FnMut(usize),
 ) -> Result<(OfflineMetrics, f64, Option<Diagnostics>)> {
-    let loader = corpus.loader(config.data.episode_cache)?;
+    let loader = corpus.loader(config.data.episode_cache, config.train.selector.chunk)?;
     let mut accumulator = OfflineAccumulator::new(config.model.horizon);
     let mut diagnostics = DiagnosticsAccumulator::new();
     let (mut loss, mut rows) = (0.0, 0usize);
@@ -599,6 +604,10 @@ impl PhaseModel for SelectorPhaseModel<'_> {
 
     fn describe(&self, model: &Selector) -> String {
         format!("{}; planner {}", describe(model, self.config), self.planner.checkpoint.display())
+    }
+
+    fn chunk(&self) -> ChunkSource {
+        self.config.train.selector.chunk
     }
 }
 

@@ -17,7 +17,7 @@ use std::path::Path;
 use burn::optim::lr_scheduler::module_lr_scheduler::ModuleLearningRate;
 use burn::tensor::{Device, Tensor, TensorData};
 use sparkvla_data::SampleId;
-use sparkvla_data::loader::DecisionSample;
+use sparkvla_data::loader::{ChunkSource, DecisionSample};
 use sparkvla_model::context::Commands;
 use sparkvla_model::planner::Planner;
 use sparkvla_model::pretrain::{ActionPretrain, ActionPretrainConfig};
@@ -237,7 +237,7 @@ impl PhaseModel for PretrainPhaseModel<'_> {
     fn validate(&self, model: &ActionPretrain, device: &Device) -> Result<Option<Metrics>> {
         let Some((corpus, ids)) = &self.validation else { return Ok(None) };
         let device = device.clone().inner();
-        let loader = corpus.loader(self.config.data.episode_cache)?;
+        let loader = corpus.loader(self.config.data.episode_cache, ChunkSource::Recorded)?;
         let (mut error, mut target, mut count) = (0.0f64, 0.0f64, 0usize);
         let mut environment = ExplainedVariance::default();
         for_each_batch(&loader, ids, self.batch, |samples| {

@@ -20,7 +20,7 @@ use burn::optim::{GradientsParams, ModuleOptimizer};
 use burn::tensor::distributed::{DistributedConfig, DistributedContext, ReduceOperation};
 use burn::tensor::{Device, Tensor};
 use serde::Serialize;
-use sparkvla_data::loader::{DecisionLoader, DecisionSample};
+use sparkvla_data::loader::{ChunkSource, DecisionLoader, DecisionSample};
 use sparkvla_data::sampler::{MixedSampler, SamplerConfig};
 use sparkvla_data::stats::{NORM_STATS, NormStats};
 use sparkvla_model::tokenizer::CommandTokenizer;
@@ -149,6 +149,14 @@ fn run(
         Some(Corpus::open(&config.data.validation, &config.model)?)
     };
     preflight(config)?;
+    if config.train.phases.contains(&Phase::Selector) && config.train.selector.chunk == ChunkSource::Proposal
+    {
+        // Before any phase runs: a dataset without proposals fails here, not hours later.
+        corpus.loader(config.data.episode_cache, ChunkSource::Proposal)?;
+        if let Some(validation) = &validation {
+            validation.loader(config.data.episode_cache, ChunkSource::Proposal)?;
+        }
+    }
     let run_dir = &config.train.run_dir;
     std::fs::create_dir_all(run_dir).map_err(|e| TrainError::io(run_dir, e))?;
     let tokenizer = run_tokenizer(config, &corpus, validation.as_ref())?;
@@ -338,6 +346,10 @@ pub trait PhaseModel: Sync {
     fn annotate(&self, state: &mut TrainerState);
     /// A one-line description for the log.
     fn describe(&self, model: &Self::Model) -> String;
+    /// Where the training samples' chunks come from.
+    fn chunk(&self) -> ChunkSource {
+        ChunkSource::Recorded
+    }
 }
 
 /// Shared between data-parallel workers: the decision to stop, taken by device 0
@@ -487,7 +499,7 @@ impl PhaseContext<'_> {
             step = state.step;
             samples_seen = state.samples;
         }
-        let loader = self.corpus.loader(self.config.data.episode_cache)?;
+        let loader = self.corpus.loader(self.config.data.episode_cache, phase.chunk())?;
         let mut log = if leader { Some(MetricsLog::open(&self.dir, step)?) } else { None };
         if leader {
             self.monitor.message(&format!("{} phase: {}", self.phase, phase.describe(&model)));

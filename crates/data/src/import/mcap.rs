@@ -637,6 +637,7 @@ impl<'a> McapImporter<'a> {
                     images,
                     segments,
                     kind: Some(map.kind),
+                    proposals: Vec::new(),
                 },
                 state_dim,
                 action_dim,

@@ -24,6 +24,7 @@ use crate::files::files_below;
 use crate::ids::{EpisodeIndex, TaskIndex};
 use crate::keys;
 use crate::parquet_io::read_parquet;
+use crate::proposals::{ProposalTable, read_proposals};
 use crate::record::{RecordMeta, Segment};
 use crate::segments::read_segments;
 use crate::stats::{FeatureStats, Stats};
@@ -281,6 +282,16 @@ impl Dataset {
     /// Segments of an episode, ordered.
     pub fn segments(&self, episode: EpisodeIndex) -> &[Segment] {
         self.position.get(&episode).map_or(&[], |&p| &self.segments[p])
+    }
+
+    /// The executor's proposed chunks (`meta/proposals.parquet`), read from disk on each
+    /// call; `None` when the dataset records none.
+    pub fn proposals(&self) -> Result<Option<ProposalTable>> {
+        let path = self.root.join(keys::PROPOSALS_PATH);
+        if !path.is_file() {
+            return Ok(None);
+        }
+        read_proposals(&path).map(Some)
     }
 
     /// Image feature keys, sorted.

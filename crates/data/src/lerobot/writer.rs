@@ -11,6 +11,7 @@ use crate::files::write_json;
 use crate::ids::{EpisodeIndex, FrameIndex, SegmentIndex};
 use crate::keys;
 use crate::parquet_io::{WriteOptions, write_parquet, writer_properties};
+use crate::proposals::{Proposal, write_proposals};
 use crate::record::{RecordKind, Segment};
 use crate::segments::write_segments;
 use crate::stats::{FeatureStats, Stats};
@@ -112,6 +113,9 @@ pub struct Episode {
     pub segments: Vec<SegmentSpec>,
     /// Demonstration or rollout; applies to every segment of the episode.
     pub kind: Option<RecordKind>,
+    /// The executor's proposed chunks for segments' commands at their decision frames
+    /// (`meta/proposals.parquet`); empty for a dataset that records none.
+    pub proposals: Vec<Proposal>,
 }
 
 struct OpenFile {
@@ -141,6 +145,7 @@ pub struct DatasetWriter {
     tasks: Vec<String>,
     task_lookup: HashMap<String, i64>,
     segments: Vec<Segment>,
+    proposals: Vec<(i64, Proposal)>,
     numeric: BTreeMap<&'static str, (Vec<f32>, usize)>,
     frames: i64,
     finished: bool,
@@ -210,6 +215,7 @@ impl DatasetWriter {
             tasks: Vec::new(),
             task_lookup: HashMap::new(),
             segments: Vec::new(),
+            proposals: Vec::new(),
             numeric,
             frames: 0,
             finished: false,
@@ -299,6 +305,7 @@ impl DatasetWriter {
                 .check(length as i64, segments.get(k + 1))
                 .map_err(|reason| DataError::invalid(at(), reason))?;
         }
+        self.check_proposals(episode, length, &at)?;
 
         let task_index = match self.task_lookup.get(&episode.task) {
             Some(&i) => i,
@@ -322,8 +329,49 @@ impl DatasetWriter {
             from,
         });
         self.segments.extend(segments);
+        self.proposals.extend(episode.proposals.iter().map(|p| (index.get(), p.clone())));
         self.frames += length as i64;
         Ok(index)
+    }
+
+    /// Every proposal names a segment and a frame of the episode, holds finite whole
+    /// actions, and is as long as every other chunk of the dataset.
+    fn check_proposals(&self, episode: &Episode, length: usize, at: &dyn Fn() -> Origin) -> Result<()> {
+        let da = self.spec.action_names.len();
+        let Some(first) = self.proposals.first().map(|(_, p)| p).or(episode.proposals.first()) else {
+            return Ok(());
+        };
+        let width = first.actions.len();
+        for p in &episode.proposals {
+            let at = || at().field(keys::PROPOSALS_PATH);
+            if p.segment < 0 || p.segment as usize >= episode.segments.len() {
+                return Err(DataError::invalid(
+                    at(),
+                    format!("a chunk for segment {} of {}", p.segment, episode.segments.len()),
+                ));
+            }
+            if p.frame < 0 || p.frame as usize >= length {
+                return Err(DataError::invalid(at(), format!("a chunk at frame {} of {length}", p.frame)));
+            }
+            if p.actions.is_empty() || !p.actions.len().is_multiple_of(da) || p.actions.len() != width {
+                return Err(DataError::invalid(
+                    at(),
+                    format!(
+                        "segment {} frame {}: {} values, expected whole actions of {da} and {width} as in the first chunk",
+                        p.segment,
+                        p.frame,
+                        p.actions.len()
+                    ),
+                ));
+            }
+            if p.actions.iter().any(|v| !v.is_finite()) {
+                return Err(DataError::invalid(
+                    at(),
+                    format!("segment {} frame {}: a non-finite action", p.segment, p.frame),
+                ));
+            }
+        }
+        Ok(())
     }
 
     fn episode_batch(
@@ -473,6 +521,9 @@ impl DatasetWriter {
         write_parquet(&meta(keys::TASKS_PARQUET_PATH), &[tasks_batch], options)?;
 
         write_segments(&meta(keys::SEGMENTS_PATH), &self.segments)?;
+        if !self.proposals.is_empty() {
+            write_proposals(&meta(keys::PROPOSALS_PATH), &self.proposals)?;
+        }
 
         let stats = Stats(
             self.numeric
