@@ -12,6 +12,7 @@ use sparkvla_eval::policy::TrainedModels;
 use sparkvla_eval::results::EpisodeKey;
 use sparkvla_eval::sim::Sim;
 use sparkvla_eval::skill;
+use sparkvla_eval::task::Split;
 use sparkvla_model::device::DeviceKind;
 
 /// `sparkvla bench rollout`.
@@ -39,15 +40,16 @@ pub fn rollout(args: RolloutBench) -> anyhow::Result<()> {
     let config = SuiteConfig::default();
     let policy =
         Policy { baseline: Baseline::Expert, planner: PlannerChoice::Oracle, models: None, horizon: 50 };
-    let keys: Vec<EpisodeKey> =
-        (0..args.episodes).map(|case| EpisodeKey { condition: Condition::Ideal, case, rollout: 0 }).collect();
+    let keys: Vec<EpisodeKey> = (0..args.episodes)
+        .map(|case| EpisodeKey { condition: Condition::Ideal, case, rollout: 0, split: Split::Test })
+        .collect();
 
     // The reference: the same expert episodes, physics and control only.
     let mut bare = Sim::new(args.image_size, false)?;
     let start = Instant::now();
     let mut bare_steps = 0usize;
     for key in &keys {
-        let task = key.condition.task(key.case);
+        let task = key.condition.task(key.split, key.case);
         bare.reset(&task.layout);
         for subtask in &task.subtasks {
             for _ in 0..config.steps_per_subtask {
@@ -81,7 +83,7 @@ pub fn rollout(args: RolloutBench) -> anyhow::Result<()> {
     if let Some(checkpoint) = &args.checkpoint {
         let models = TrainedModels::load(checkpoint, &args.device.device()?)?;
         let mut sim = Sim::new(models.image_size(), true)?;
-        let task = Condition::Ideal.task(0);
+        let task = Condition::Ideal.task(Split::Test, 0);
         sim.reset(&task.layout);
         let observation = sim.observe()?;
         let command = task.subtasks[0].command();

@@ -8,6 +8,7 @@ use sparkvla_eval::closed_loop::{Baseline, PlannerChoice};
 use sparkvla_eval::condition::Condition;
 use sparkvla_eval::config::SuiteConfig;
 use sparkvla_eval::run::{self, DEFAULT_HORIZON, SimOptions};
+use sparkvla_eval::task::Split;
 use sparkvla_model::device::DeviceKind;
 
 use crate::progress;
@@ -26,9 +27,13 @@ pub struct SimArgs {
     /// memory-exploration, memory-execution, mix.
     #[arg(long, default_value = "all")]
     conditions: String,
-    /// Held-out cases per condition.
+    /// Cases per condition.
     #[arg(long, default_value_t = 10)]
     cases: usize,
+    /// Where the cases come from: `test` (held out, for reported figures) or `val` (for
+    /// choosing settings).
+    #[arg(long, default_value = "test")]
+    split: String,
     /// Rollouts per case.
     #[arg(long, default_value_t = 1)]
     rollouts: usize,
@@ -98,6 +103,10 @@ pub fn sim(args: SimArgs) -> anyhow::Result<()> {
             PlannerArg::Oracle => PlannerChoice::Oracle,
         },
         conditions,
+        split: match Split::parse(&args.split) {
+            Some(split) => split,
+            None => bail!("unknown split {:?} (expected val or test)", args.split),
+        },
         cases: args.cases,
         rollouts: args.rollouts,
         shard: parse_shard(&args.shard)?,

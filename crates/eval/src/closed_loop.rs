@@ -8,15 +8,15 @@
 //! the last subtask's STOP or at the step bound.
 
 use crate::condition::{Condition, RANDOMIZATION_DELAY, Randomizer};
-use crate::config::SuiteConfig;
+use crate::config::{SuiteConfig, Unconfirmed};
 use crate::error::{EvalError, Result};
-use crate::executor::{Executor, ExecutorNoise, ScriptedExecutor};
+use crate::executor::{Executor, ExecutorNoise, ScriptedExecutor, hold};
 use crate::policy::TrainedModels;
 use crate::results::{DecisionRecord, EpisodeKey, EpisodeResult};
 use crate::rng::Rng;
 use crate::sim::{ACTION_DIM, Observation, Sim};
 use crate::skill;
-use crate::task::{Progress, Task};
+use crate::task::{Progress, Split, Task};
 use burn::tensor::Tensor;
 use sparkvla_train::config::SelectorObjective;
 use std::time::Instant;
@@ -134,7 +134,7 @@ pub fn run_episode(
     keep_softmax: bool,
 ) -> Result<EpisodeResult> {
     let condition = key.condition;
-    let task = condition.task(key.case);
+    let task = condition.task(key.split, key.case);
     let seed = episode_seed(key);
     sim.reset(&task.layout);
     if condition.skips_first_subtask() {
@@ -223,20 +223,28 @@ pub fn run_episode(
                 focus_distance: Some(skill::focus_distance(subtask, &world) as f32),
                 softmax,
             });
-            let run = match choice {
+            let held;
+            let actions = match choice {
                 Choice::Stop => {
                     stops += 1;
                     if stops >= confirmations {
                         break;
                     }
-                    config.stop.unconfirmed_actions.min(chunk.len())
+                    let wait = config.stop.unconfirmed_actions.min(chunk.len());
+                    match config.stop.while_unconfirmed {
+                        Unconfirmed::Execute => &chunk[..wait],
+                        Unconfirmed::Hold => {
+                            held = vec![hold(&world); wait];
+                            &held[..]
+                        }
+                    }
                 }
                 Choice::Prefix(n) => {
                     stops = 0;
-                    n
+                    &chunk[..n]
                 }
             };
-            for action in &chunk[..run] {
+            for action in actions {
                 sim.step(action);
                 steps += 1;
                 if let Some(randomizer) = randomizer.as_mut()
@@ -300,7 +308,14 @@ fn warm_start(sim: &mut Sim, task: &Task, config: &SuiteConfig) -> Result<()> {
 
 /// The seed of one episode: its case, condition and rollout.
 pub fn episode_seed(key: &EpisodeKey) -> u64 {
-    let mut rng = Rng::stream(key.case as u64, (key.condition as u64) << 20 | key.rollout as u64);
+    // Test episodes keep the draws they had before other splits could be evaluated.
+    let split: u64 = match key.split {
+        Split::Test => 0,
+        Split::Val => 1,
+        Split::Train => 2,
+    };
+    let mut rng =
+        Rng::stream(key.case as u64, split << 40 | (key.condition as u64) << 20 | key.rollout as u64);
     rng.next_u64()
 }
 
@@ -314,6 +329,7 @@ fn softmax(scores: &[f32]) -> Vec<f32> {
 /// The cases of a run in a fixed order, and the share of them one shard runs.
 pub fn episode_keys(
     conditions: &[Condition],
+    split: Split,
     cases: usize,
     rollouts: usize,
     shard: (usize, usize),
@@ -322,7 +338,7 @@ pub fn episode_keys(
     for &condition in conditions {
         for case in 0..cases {
             for rollout in 0..rollouts {
-                keys.push(EpisodeKey { condition, case, rollout });
+                keys.push(EpisodeKey { condition, case, rollout, split });
             }
         }
     }
@@ -350,9 +366,9 @@ mod tests {
 
     #[test]
     fn shards_split_the_episodes_without_overlap() {
-        let all = episode_keys(&Condition::ALL, 3, 2, (0, 1));
+        let all = episode_keys(&Condition::ALL, Split::Test, 3, 2, (0, 1));
         let mut union: Vec<EpisodeKey> =
-            (0..4).flat_map(|i| episode_keys(&Condition::ALL, 3, 2, (i, 4))).collect();
+            (0..4).flat_map(|i| episode_keys(&Condition::ALL, Split::Test, 3, 2, (i, 4))).collect();
         union.sort();
         let mut sorted = all.clone();
         sorted.sort();

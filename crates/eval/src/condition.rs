@@ -96,12 +96,13 @@ impl Condition {
         }
     }
 
-    /// The held-out task of case `case`. Ideal and both dynamic conditions share cases (task
-    /// and layout); the executor's and the perturbations' draws are per condition.
-    pub fn task(self, case: usize) -> Task {
+    /// The task of case `case` of `split` (`test`: held out; `val`: for choosing settings).
+    /// Ideal and both dynamic conditions share cases (task and layout); the executor's and
+    /// the perturbations' draws are per condition.
+    pub fn task(self, split: Split, case: usize) -> Task {
         let families = self.families();
         let family = families[case % families.len()];
-        Task::generate(family, Split::Test.seed(family, case / families.len()))
+        Task::generate(family, split.seed(family, case / families.len()))
     }
 
     /// Whether objects are moved during subtasks.
@@ -189,11 +190,21 @@ mod tests {
     #[test]
     fn ideal_and_dynamic_conditions_share_cases_and_memory_conditions_hide_or_recall() {
         for case in 0..4 {
-            assert_eq!(Condition::Ideal.task(case), Condition::DynamicRandomization.task(case));
-            assert_eq!(Condition::Ideal.task(case), Condition::DynamicObservation.task(case));
+            assert_eq!(
+                Condition::Ideal.task(Split::Test, case),
+                Condition::DynamicRandomization.task(Split::Test, case)
+            );
+            assert_eq!(
+                Condition::Ideal.task(Split::Test, case),
+                Condition::DynamicObservation.task(Split::Test, case)
+            );
         }
-        assert!(Condition::MemoryExploration.task(0).family == Family::FindAndFetch);
-        assert!(Condition::MemoryExecution.task(0).family == Family::Recall);
+        assert!(Condition::MemoryExploration.task(Split::Test, 0).family == Family::FindAndFetch);
+        assert!(Condition::MemoryExecution.task(Split::Test, 0).family == Family::Recall);
+        // Settings are chosen on val cases, never on the held-out ones.
+        for case in 0..4 {
+            assert_ne!(Condition::Ideal.task(Split::Val, case), Condition::Ideal.task(Split::Test, case));
+        }
         assert!(Condition::Mix.randomizes() && Condition::Mix.skips_first_subtask());
     }
 }

@@ -31,9 +31,23 @@ pub struct SuiteConfig {
 pub struct StopConfig {
     /// Consecutive STOP decisions that end a subtask (1 = the first STOP ends it).
     pub confirmations: usize,
-    /// While a STOP is unconfirmed, this many actions of the chunk proposed at that
-    /// decision run before the selector decides again on a fresh observation.
+    /// While a STOP is unconfirmed, this many control steps pass before the selector
+    /// decides again on a fresh observation.
     pub unconfirmed_actions: usize,
+    /// What those steps do.
+    pub while_unconfirmed: Unconfirmed,
+}
+
+/// What runs while a STOP waits for its confirmation.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Unconfirmed {
+    /// The first actions of the chunk proposed at that decision (an executor that keeps
+    /// acting after its goal can undo it meanwhile).
+    Execute,
+    /// The hand holds still and the gripper keeps its state, so the window only watches:
+    /// an object settling or moved shows before the STOP is confirmed.
+    Hold,
 }
 
 /// The oracle-with-mistakes that ends subtasks in recorded rollouts.
@@ -55,7 +69,11 @@ impl Default for SuiteConfig {
             steps_per_subtask: 150,
             settle_frames: 5,
             executor: ExecutorNoise { perception: 0.003, bias: 0.06, walk: 0.02 },
-            stop: StopConfig { confirmations: 2, unconfirmed_actions: 4 },
+            stop: StopConfig {
+                confirmations: 2,
+                unconfirmed_actions: 4,
+                while_unconfirmed: Unconfirmed::Execute,
+            },
             rollout: RolloutConfig {
                 prefixes: vec![10, 25, 50],
                 stop_when_done: 0.7,

@@ -71,10 +71,15 @@ impl ScriptedExecutor {
     }
 
     fn hover(world: &World, horizon: usize) -> Vec<[f32; ACTION_DIM]> {
-        let mut still = [0.0; ACTION_DIM];
-        still[6] = if world.closed { 1.0 } else { -1.0 };
-        vec![still; horizon]
+        vec![hold(world); horizon]
     }
+}
+
+/// The action that keeps the hand where it is and the gripper as it is.
+pub fn hold(world: &World) -> [f32; ACTION_DIM] {
+    let mut still = [0.0; ACTION_DIM];
+    still[6] = if world.closed { 1.0 } else { -1.0 };
+    still
 }
 
 impl Executor for ScriptedExecutor {

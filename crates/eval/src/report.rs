@@ -4,9 +4,10 @@
 
 use crate::condition::Condition;
 use crate::results::EpisodeResult;
+use crate::task::Split;
 use serde::Serialize;
 use sparkvla_train::plot::Histogram;
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::fmt::Write;
 
 /// Metrics of one policy on one condition (or on all of them).
@@ -131,6 +132,8 @@ pub struct Report {
     pub overall: BTreeMap<String, Cell>,
     /// `policy → prefix length → count`.
     pub prefix_counts: BTreeMap<String, BTreeMap<usize, u64>>,
+    /// The splits the cases come from (`test` alone for held-out figures).
+    pub splits: BTreeSet<Split>,
 }
 
 impl Report {
@@ -147,6 +150,7 @@ impl Report {
                 .or_default()
                 .add(result);
             report.overall.entry(policy.clone()).or_default().add(result);
+            report.splits.insert(result.key.split);
             let counts = report.prefix_counts.entry(policy).or_default();
             for d in &result.decisions {
                 *counts.entry(d.chosen).or_default() += 1;
@@ -159,7 +163,12 @@ impl Report {
     pub fn markdown(&self) -> String {
         let mut out = String::new();
         let w = &mut out;
-        let _ = writeln!(w, "Success rate (%) per condition, micro-averaged over all episodes:\n");
+        let splits: Vec<&str> = self.splits.iter().map(|s| s.name()).collect();
+        let _ = writeln!(
+            w,
+            "Success rate (%) per condition on {} cases, micro-averaged over all episodes:\n",
+            splits.join(" + ")
+        );
         let mut header = String::from("| Policy |");
         let mut rule = String::from("|---|");
         for c in Condition::ALL {
@@ -317,8 +326,8 @@ mod tests {
     use crate::results::{DecisionRecord, EpisodeKey};
 
     fn episode(condition: Condition, success: bool, decisions: &[(usize, bool)]) -> EpisodeResult {
-        let key = EpisodeKey { condition, case: 0, rollout: 0 };
-        let mut r = EpisodeResult::new(key, "selector".into(), &condition.task(0), 0);
+        let key = EpisodeKey { condition, case: 0, rollout: 0, split: Split::Test };
+        let mut r = EpisodeResult::new(key, "selector".into(), &condition.task(Split::Test, 0), 0);
         r.success = success;
         r.decisions = decisions
             .iter()

@@ -3,7 +3,7 @@
 
 use crate::condition::{Condition, Perturbation};
 use crate::error::{EvalError, Result};
-use crate::task::{Family, Task};
+use crate::task::{Family, Split, Task};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::fs::{File, OpenOptions};
@@ -22,6 +22,10 @@ pub struct EpisodeKey {
     pub case: usize,
     /// Rollout of the case (the executor's and the perturbations' draws).
     pub rollout: usize,
+    /// The split the case is drawn from (results written before splits were recorded are
+    /// `test`).
+    #[serde(default = "Split::held_out")]
+    pub split: Split,
 }
 
 /// One decision of the closed loop.
@@ -105,7 +109,7 @@ impl EpisodeResult {
 
     /// The record of an episode that failed with `error`.
     pub fn failed(key: EpisodeKey, policy: String, seed: u64, error: String) -> Self {
-        let task = key.condition.task(key.case);
+        let task = key.condition.task(key.split, key.case);
         let mut result = Self::new(key, policy, &task, seed);
         result.error = Some(error);
         result
@@ -240,8 +244,8 @@ mod tests {
     use super::*;
 
     fn result(case: usize) -> EpisodeResult {
-        let key = EpisodeKey { condition: Condition::Ideal, case, rollout: 0 };
-        EpisodeResult::new(key, "selector".into(), &Condition::Ideal.task(case), 1)
+        let key = EpisodeKey { condition: Condition::Ideal, case, rollout: 0, split: Split::Test };
+        EpisodeResult::new(key, "selector".into(), &Condition::Ideal.task(Split::Test, case), 1)
     }
 
     #[test]
@@ -261,6 +265,15 @@ mod tests {
         assert_eq!(std::fs::read(&path).unwrap(), whole, "the cut line is removed before appending");
         std::fs::write(&path, b"not json\n").unwrap();
         assert!(read(&path).unwrap_err().to_string().contains("line 1"));
+    }
+
+    #[test]
+    fn results_from_before_splits_were_recorded_are_test_cases() {
+        let mut line = serde_json::to_value(result(3)).unwrap();
+        assert_eq!(line["split"], "test");
+        line.as_object_mut().unwrap().remove("split");
+        let read_back: EpisodeResult = serde_json::from_value(line).unwrap();
+        assert_eq!(read_back, result(3));
     }
 
     #[test]

@@ -9,6 +9,7 @@ use crate::policy::TrainedModels;
 use crate::report::{self, Report};
 use crate::results::{self, EpisodeKey, EpisodeResult, RESULTS, ResultsWriter};
 use crate::sim::Sim;
+use crate::task::Split;
 use crate::workers;
 use burn::tensor::Device;
 use serde::{Deserialize, Serialize};
@@ -34,6 +35,8 @@ pub struct SimOptions {
     pub planner: PlannerChoice,
     /// Conditions, in order.
     pub conditions: Vec<Condition>,
+    /// The split the cases come from: `test` (held out) or `val` (for choosing settings).
+    pub split: Split,
     /// Cases per condition.
     pub cases: usize,
     /// Rollouts per case.
@@ -54,6 +57,8 @@ struct Settings {
     policy: String,
     checkpoint: Option<PathBuf>,
     conditions: Vec<Condition>,
+    #[serde(default = "Split::held_out")]
+    split: Split,
     cases: usize,
     rollouts: usize,
     shard: (usize, usize),
@@ -79,6 +84,11 @@ pub fn evaluate(out: &Path, options: &SimOptions, progress: &dyn Fn(usize, usize
     if options.cases == 0 || options.rollouts == 0 || options.conditions.is_empty() {
         return Err(EvalError::Invalid(
             "--cases, --rollouts and --conditions must each name at least one".into(),
+        ));
+    }
+    if options.split == Split::Train {
+        return Err(EvalError::Invalid(
+            "--split train: the train cases are the ones `collect` records; evaluate on val or test".into(),
         ));
     }
     if options.shard.1 == 0 || options.shard.0 >= options.shard.1 {
@@ -113,6 +123,7 @@ pub fn evaluate(out: &Path, options: &SimOptions, progress: &dyn Fn(usize, usize
         policy: name.clone(),
         checkpoint: probe.as_ref().map(|m| m.checkpoint.clone()),
         conditions: options.conditions.clone(),
+        split: options.split,
         cases: options.cases,
         rollouts: options.rollouts,
         shard: options.shard,
@@ -124,8 +135,13 @@ pub fn evaluate(out: &Path, options: &SimOptions, progress: &dyn Fn(usize, usize
     let earlier = results::read(&results_path)?;
     let finished: HashSet<EpisodeKey> =
         earlier.iter().filter(|r| r.policy == name).map(|r| r.key.clone()).collect();
-    let keys: Vec<EpisodeKey> =
-        closed_loop::episode_keys(&options.conditions, options.cases, options.rollouts, options.shard);
+    let keys: Vec<EpisodeKey> = closed_loop::episode_keys(
+        &options.conditions,
+        options.split,
+        options.cases,
+        options.rollouts,
+        options.shard,
+    );
     let total = keys.len();
     let todo: Vec<usize> = (0..keys.len()).filter(|&i| !finished.contains(&keys[i])).collect();
     let resumed = total - todo.len();

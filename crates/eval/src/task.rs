@@ -167,7 +167,7 @@ pub struct Task {
 }
 
 /// A case split: disjoint seed ranges, so held-out cases never appear in collection.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Split {
     /// For demonstrations and rollouts.
@@ -187,6 +187,20 @@ impl Split {
             "test" => Some(Self::Test),
             _ => None,
         }
+    }
+
+    /// Its name, as [`Split::parse`] reads it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Train => "train",
+            Self::Val => "val",
+            Self::Test => "test",
+        }
+    }
+
+    /// The held-out split, which results files from before splits were recorded hold.
+    pub fn held_out() -> Self {
+        Self::Test
     }
 
     /// The seed of case `index` of family `family`.

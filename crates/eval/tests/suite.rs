@@ -20,7 +20,7 @@ fn policy(baseline: Baseline) -> Policy {
 }
 
 fn key(condition: Condition, case: usize) -> EpisodeKey {
-    EpisodeKey { condition, case, rollout: 0 }
+    EpisodeKey { condition, case, rollout: 0, split: Split::Test }
 }
 
 #[test]
@@ -91,7 +91,7 @@ fn dynamic_randomization_moves_one_object_per_subtask_ten_steps_in_alternating_d
             false,
         )
         .unwrap();
-        let task = Condition::DynamicRandomization.task(case);
+        let task = Condition::DynamicRandomization.task(Split::Test, case);
         let onsets: Vec<usize> =
             std::iter::once(0).chain(result.switches.iter().copied()).take(result.switches.len()).collect();
         assert_eq!(
@@ -108,7 +108,7 @@ fn dynamic_randomization_moves_one_object_per_subtask_ten_steps_in_alternating_d
             assert_eq!((p.to[0], p.from[0]), (p.from[0], p.to[0]), "only y changes");
             sign = -sign;
         }
-        assert_eq!(task, Condition::Ideal.task(case), "the same case as ideal");
+        assert_eq!(task, Condition::Ideal.task(Split::Test, case), "the same case as ideal");
     }
     let ideal =
         run_episode(&mut sim, &policy(Baseline::Expert), &key(Condition::Ideal, 0), &config, false).unwrap();
@@ -128,14 +128,14 @@ fn dynamic_observation_starts_with_the_first_subtask_done_and_memory_cases_hide_
         (0, true, 0),
         "the first goal holds at the first decision"
     );
-    assert_eq!(result.commands[0], Condition::DynamicObservation.task(0).subtasks[0].command());
+    assert_eq!(result.commands[0], Condition::DynamicObservation.task(Split::Test, 0).subtasks[0].command());
     assert_eq!(result.switches[0], 0, "the oracle stops at once");
 
-    let task = Condition::MemoryExploration.task(0);
+    let task = Condition::MemoryExploration.task(Split::Test, 0);
     sim.reset(&task.layout);
     let object = task.subtasks.iter().find_map(Subtask::related_object).unwrap();
     assert!(is_hidden(&sim.world(), object));
-    let recall = Condition::MemoryExecution.task(0);
+    let recall = Condition::MemoryExecution.task(Split::Test, 0);
     assert_eq!(recall.family, Family::Recall);
     let mix = run_episode(&mut sim, &oracle, &key(Condition::Mix, 0), &config, false).unwrap();
     assert!(mix.decisions[0].done, "mix starts after the first subtask");
