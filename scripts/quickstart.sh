@@ -20,8 +20,12 @@ bin=${CARGO_TARGET_DIR:-target}/release/sparkvla
 rm -rf "$run"
 mkdir -p "$run"
 elapsed "collecting"
-"$bin" collect --split train --kind demo --episodes 40 --out "$run/demos"
-"$bin" collect --split train --kind rollout --episodes 40 --out "$run/rollouts"
+# 120 + 120 training episodes: the planner copies the instruction's names into its commands
+# only with this much (greedy exact match on val 77–82 % after 600–800 steps, against 61 %
+# from 40 + 40, where longer training overfits). Three times the samples need three times
+# the selector steps (held-out Stop Acc. 72.8 % after 1,000, 82.4 % at step 1,500 of 3,000).
+"$bin" collect --split train --kind demo --episodes 120 --out "$run/demos"
+"$bin" collect --split train --kind rollout --episodes 120 --out "$run/rollouts"
 "$bin" collect --split val --kind demo --episodes 8 --out "$run/demos-val"
 "$bin" collect --split val --kind rollout --episodes 8 --out "$run/rollouts-val"
 "$bin" labels build --dataset "$run/demos" --dataset "$run/rollouts" --out "$run/labels" --config configs/labels.toml
@@ -30,12 +34,15 @@ elapsed "pretraining, then training the planner and the selector"
 # The suite records simulator state, so the pretraining also regresses it (an auxiliary
 # target; the policy never reads it): held-out planner exact match 58 % against 43 % without.
 "$bin" train --config configs/mini.toml --set data.labels="$run/labels" --set data.validation="$run/labels-val" \
-    --set train.run_dir="$run/train" --set train.pretrain.environment_weight=1
+    --set train.run_dir="$run/train" --set train.pretrain.environment_weight=1 \
+    --set train.planner.steps=800 --set train.planner.warmup=80 \
+    --set train.selector.steps=3000 --set train.selector.warmup=300
 "$bin" eval offline --checkpoint "$run/train" --labels "$run/labels-val" --out "$run/eval/offline"
 elapsed "training the stop-head baseline on the same planner, labels and budget"
 "$bin" train --config configs/mini.toml --set data.labels="$run/labels" --set data.validation="$run/labels-val" \
     --set train.run_dir="$run/train-stop-head" --set 'train.phases=["selector"]' \
-    --set train.selector.planner="$run/train/planner" --set train.selector.objective=stop-head
+    --set train.selector.planner="$run/train/planner" --set train.selector.objective=stop-head \
+    --set train.selector.steps=3000 --set train.selector.warmup=300
 elapsed "closed-loop evaluation"
 "$bin" eval sim --checkpoint "$run/train" --conditions all --cases "$cases" --out "$run/eval/selector"
 "$bin" eval sim --checkpoint "$run/train" --planner oracle --conditions all --cases "$cases" \
