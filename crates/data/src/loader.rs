@@ -124,7 +124,7 @@ pub struct DecisionLoader<'a> {
     config: LoaderConfig,
     normalizers: Vec<Option<Normalizers>>,
     /// Per dataset, with [`ChunkSource::Proposal`].
-    proposals: Vec<ProposalTable>,
+    proposals: Vec<Arc<ProposalTable>>,
     cache: Mutex<HashMap<(DatasetIndex, EpisodeIndex), Arc<EpisodeFrames>>>,
 }
 
@@ -355,7 +355,7 @@ impl<'a> DecisionLoader<'a> {
 }
 
 /// The proposals of `dataset`, checked to hold chunks of `horizon` actions.
-fn proposal_table(dataset: &Dataset, horizon: usize) -> Result<ProposalTable> {
+fn proposal_table(dataset: &Dataset, horizon: usize) -> Result<Arc<ProposalTable>> {
     let path = dataset.root().join(keys::PROPOSALS_PATH);
     let table = dataset.proposals()?.ok_or_else(|| {
         DataError::invalid(

@@ -252,6 +252,7 @@ fn record(sim: &mut Sim, options: &CollectOptions, i: usize) -> Result<Option<Ep
     match options.kind {
         RecordKind::Demo => {
             for subtask in &task.subtasks {
+                let command = subtask.command();
                 // At least one frame per subtask, so consecutive segments never share an onset.
                 while recorder.len() == onset || !subtask.done(&sim.world()) {
                     if recorder.len() as usize >= horizon {
@@ -260,13 +261,12 @@ fn record(sim: &mut Sim, options: &CollectOptions, i: usize) -> Result<Option<Ep
                     let observation = sim.observe()?;
                     let world = sim.world();
                     let action = skill::act(subtask, &world);
-                    let command = subtask.command();
                     let running = Running { command: &command, onset, tau: None };
                     proposer.propose(&mut recorder, &segments, Some(running), &observation, &world);
                     recorder.frame(&observation, &world, &action)?;
                     sim.step(&action);
                 }
-                segments.push(SegmentSpec { command: subtask.command(), onset, tau: Some(recorder.len()) });
+                segments.push(SegmentSpec { command, onset, tau: Some(recorder.len()) });
                 onset = recorder.len();
             }
         }

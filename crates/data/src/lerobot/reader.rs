@@ -37,7 +37,7 @@ use parquet::arrow::arrow_reader::{
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
 use std::path::{Path, PathBuf};
-use std::sync::OnceLock;
+use std::sync::{Arc, OnceLock};
 
 /// One episode as listed by the episodes metadata.
 #[derive(Clone, Debug, PartialEq)]
@@ -125,6 +125,8 @@ pub struct Dataset {
     has_sidecar: bool,
     files: Vec<DataFile>,
     cameras: Vec<String>,
+    /// `meta/proposals.parquet`, read on first use and shared by every loader after.
+    proposals: OnceLock<Option<Arc<ProposalTable>>>,
 }
 
 impl Dataset {
@@ -173,6 +175,7 @@ impl Dataset {
             has_sidecar: false,
             files,
             cameras,
+            proposals: OnceLock::new(),
         };
         let sidecar = dataset.root.join(keys::SEGMENTS_PATH);
         if sidecar.exists() {
@@ -284,14 +287,15 @@ impl Dataset {
         self.position.get(&episode).map_or(&[], |&p| &self.segments[p])
     }
 
-    /// The executor's proposed chunks (`meta/proposals.parquet`), read from disk on each
-    /// call; `None` when the dataset records none.
-    pub fn proposals(&self) -> Result<Option<ProposalTable>> {
-        let path = self.root.join(keys::PROPOSALS_PATH);
-        if !path.is_file() {
-            return Ok(None);
+    /// The executor's proposed chunks (`meta/proposals.parquet`), read on the first call;
+    /// `None` when the dataset records none.
+    pub fn proposals(&self) -> Result<Option<Arc<ProposalTable>>> {
+        if let Some(table) = self.proposals.get() {
+            return Ok(table.clone());
         }
-        read_proposals(&path).map(Some)
+        let path = self.root.join(keys::PROPOSALS_PATH);
+        let table = if path.is_file() { Some(Arc::new(read_proposals(&path)?)) } else { None };
+        Ok(self.proposals.get_or_init(|| table).clone())
     }
 
     /// Image feature keys, sorted.
