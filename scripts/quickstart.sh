@@ -14,7 +14,7 @@ cases=${CASES:-4}
 started=$(date +%s)
 elapsed() { echo "[$(( $(date +%s) - started )) s] $*"; }
 
-bash scripts/setup-mujoco.sh
+bash scripts/setup.sh
 cargo build --release --quiet
 bin=${CARGO_TARGET_DIR:-target}/release/sparkvla
 rm -rf "$run"

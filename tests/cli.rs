@@ -281,3 +281,35 @@ fn an_unbuilt_device_or_a_bad_preset_is_a_one_line_error() {
     let error = fails(&["bench", "scorer", "--preset", preset.to_str().unwrap(), "--no-reference"]);
     assert!(error.contains("model.scorer.num_layer") && error.contains("model.scorer.num_layers"), "{error}");
 }
+
+#[test]
+fn dataset_frame_writes_a_decoded_video_frame_and_info_names_the_storage() {
+    let fixture = "crates/data/tests/fixtures/lerobot/hevc";
+    let info = ok(&["dataset", "info", "--dataset", fixture]);
+    assert!(info.contains("camera observation.images.front: video, hevc yuv420p, 64×48"), "{info}");
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("frame.png").display().to_string();
+    let args = ["dataset", "frame", "--dataset", fixture, "--episode", "1", "--frame", "9", "--out", &out];
+    let written = ok(&args);
+    assert!(written.contains("episode 1, frame 9, 64×48"), "{written}");
+    let png = std::fs::read(&out).unwrap();
+    let reference = std::fs::read(format!("{fixture}/expected/frame-001-009.png")).unwrap();
+    assert_eq!(image_rgb(&png), image_rgb(&reference), "the frame LeRobot's pyav backend decodes");
+    let err = fails(&args);
+    assert!(err.contains("already exists"), "{err}");
+    let other = dir.path().join("other.png").display().to_string();
+    let frame = |episode: &str, frame: &str, camera: &[&str]| {
+        let mut args = vec!["dataset", "frame", "--dataset", fixture, "--episode", episode, "--frame", frame];
+        args.extend(camera);
+        args.extend(["--out", &other]);
+        fails(&args)
+    };
+    let err = frame("1", "15", &[]);
+    assert!(err.contains("frame 15 outside the episode (length 15)"), "{err}");
+    let err = frame("0", "0", &["--camera", "wrist"]);
+    assert!(err.contains("no camera \"wrist\""), "{err}");
+}
+
+fn image_rgb(bytes: &[u8]) -> Vec<u8> {
+    sparkvla_data::camera::decode_png("c", bytes).unwrap().rgb
+}

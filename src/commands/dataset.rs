@@ -1,10 +1,11 @@
-//! `sparkvla dataset synth|info`.
+//! `sparkvla dataset synth|synth-mcap|info|frame|stats`.
 
 use crate::progress;
 use anyhow::Context;
 use clap::{Args, Subcommand, ValueEnum};
-use sparkvla_data::Dataset;
+use sparkvla_data::camera::{CameraStorage, encode_png};
 use sparkvla_data::synth::{SynthConfig, SynthKind, write_dataset};
+use sparkvla_data::{Dataset, EpisodeIndex};
 use std::path::PathBuf;
 
 #[derive(Debug, Subcommand)]
@@ -14,8 +15,10 @@ pub enum DatasetCommand {
     /// Write a synthetic MCAP recording (ROS 2 CDR: JointState, Float64MultiArray, two JPEG
     /// cameras, subtask events) matching configs/mcap-map.synthetic.toml.
     SynthMcap(SynthMcapArgs),
-    /// Summarise a dataset: version, episodes, features, segments.
+    /// Summarise a dataset: version, episodes, features, how each camera is stored, segments.
     Info(InfoArgs),
+    /// Write one camera frame, decoded from its image or video storage, as PNG.
+    Frame(FrameArgs),
     /// Compute meta/stats.json (state and action, with quantiles) from the data, e.g. for v2.1
     /// datasets, whose per-episode stats carry no quantiles.
     Stats(StatsArgs),
@@ -71,6 +74,25 @@ pub struct SynthArgs {
 }
 
 #[derive(Debug, Args)]
+pub struct FrameArgs {
+    /// Dataset folder.
+    #[arg(long)]
+    dataset: PathBuf,
+    /// Episode index.
+    #[arg(long)]
+    episode: i64,
+    /// Frame index within the episode.
+    #[arg(long)]
+    frame: usize,
+    /// Camera feature key, e.g. observation.images.front (default: the only camera).
+    #[arg(long)]
+    camera: Option<String>,
+    /// Output PNG file.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Debug, Args)]
 pub struct InfoArgs {
     /// Dataset folder.
     #[arg(long)]
@@ -82,6 +104,7 @@ pub fn run(command: DatasetCommand) -> anyhow::Result<()> {
         DatasetCommand::Synth(args) => synth(args),
         DatasetCommand::SynthMcap(args) => synth_mcap(args),
         DatasetCommand::Info(args) => info(args),
+        DatasetCommand::Frame(args) => frame(args),
         DatasetCommand::Stats(args) => stats(args),
     }
 }
@@ -143,6 +166,48 @@ fn synth(args: SynthArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+fn frame(args: FrameArgs) -> anyhow::Result<()> {
+    let dataset = Dataset::open(&args.dataset)?;
+    let camera = match args.camera {
+        Some(camera) if dataset.cameras().contains(&camera) => camera,
+        Some(camera) => {
+            anyhow::bail!(
+                "{}: no camera {camera:?} (cameras: {})",
+                args.dataset.display(),
+                dataset.cameras().join(", ")
+            )
+        }
+        None => match dataset.cameras() {
+            [only] => only.clone(),
+            [] => anyhow::bail!("{}: the dataset has no cameras", args.dataset.display()),
+            many => anyhow::bail!(
+                "{}: name one of the cameras with --camera: {}",
+                args.dataset.display(),
+                many.join(", ")
+            ),
+        },
+    };
+    if args.out.exists() {
+        anyhow::bail!("{}: already exists", args.out.display());
+    }
+    let position = dataset.cameras().iter().position(|c| *c == camera).expect("checked above");
+    let image = dataset
+        .read_camera_images(EpisodeIndex(args.episode), &[args.frame])?
+        .swap_remove(position)
+        .remove(0);
+    let png = encode_png(image.width, image.height, &image.rgb)?;
+    std::fs::write(&args.out, png).with_context(|| format!("{}: cannot write", args.out.display()))?;
+    println!(
+        "wrote {} ({camera}, episode {}, frame {}, {}×{})",
+        args.out.display(),
+        args.episode,
+        args.frame,
+        image.width,
+        image.height
+    );
+    Ok(())
+}
+
 fn info(args: InfoArgs) -> anyhow::Result<()> {
     let dataset = Dataset::open(&args.dataset)?;
     let info = dataset.info();
@@ -157,6 +222,26 @@ fn info(args: InfoArgs) -> anyhow::Result<()> {
     println!("  {} episodes, {frames} frames, {} tasks", dataset.episodes().len(), dataset.tasks().len());
     for (name, feature) in &info.features {
         println!("  {name:<32} {} {:?}", feature.dtype, feature.shape);
+    }
+    for camera in dataset.cameras() {
+        match dataset.camera_storage(camera) {
+            Some(CameraStorage::Video { .. }) => {
+                let first = dataset.episodes().first().context("no episodes")?.index;
+                let stream = dataset.video_stream(first, camera)?;
+                println!(
+                    "  camera {camera}: video, {} {}, {}×{} ({})",
+                    stream.codec,
+                    stream.pixel_format,
+                    stream.width,
+                    stream.height,
+                    dataset.video_file(first, camera)?.display()
+                );
+            }
+            _ => {
+                let shape = &info.features[camera].shape;
+                println!("  camera {camera}: PNG images in the data parquet, {:?}", shape);
+            }
+        }
     }
     if dataset.has_segments() {
         let segments: Vec<_> = dataset.episodes().iter().flat_map(|e| dataset.segments(e.index)).collect();

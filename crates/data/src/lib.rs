@@ -5,9 +5,12 @@
 //! - [`labels`]: decision samples and priorities (the paper's Algorithm 1), the label store.
 //! - [`sampler`], [`loader`]: the mixed demo/rollout sampler and the decision-sample loader.
 //! - [`stats`]: `stats.json` and quantile normalisation.
+//! - [`camera`]: decoded camera images and how a camera is stored (image or video).
 //! - [`synth`]: synthetic datasets and paper-scale metadata for tests and benchmarks.
 //! - [`import`]: MCAP / ROS 2 recordings and external subtask annotations.
+//! - [`video`]: camera frames stored as video (AV1 / H.264 / HEVC mp4), decoded by FFmpeg.
 
+pub mod camera;
 pub mod error;
 mod files;
 pub mod ids;
@@ -23,6 +26,7 @@ pub mod sampler;
 pub mod segments;
 pub mod stats;
 pub mod synth;
+pub mod video;
 
 pub use error::{DataError, Origin, Result};
 pub use ids::{DatasetIndex, EpisodeIndex, FrameIndex, SampleId, SegmentIndex, TaskIndex};

@@ -6,6 +6,7 @@
 //! `images [C]` of `[h, w, 3]` RGB8. The chunk is the recorded actions or the executor's
 //! proposal for the sample's command ([`ChunkSource`]).
 
+pub use crate::camera::{CameraImage, decode_png, encode_png};
 use crate::error::{DataError, Origin, Result, collect_in_order};
 use crate::ids::{DatasetIndex, EpisodeIndex, SampleId};
 use crate::keys;
@@ -17,19 +18,6 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
-
-/// A decoded camera image.
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct CameraImage {
-    /// Feature key.
-    pub camera: String,
-    /// Height in pixels.
-    pub height: u32,
-    /// Width in pixels.
-    pub width: u32,
-    /// `[height, width, 3]` RGB8, row-major.
-    pub rgb: Vec<u8>,
-}
 
 /// The frame where the current subtask started, from which the anchor is computed.
 #[derive(Clone, Debug, PartialEq)]
@@ -97,6 +85,9 @@ pub struct LoaderConfig {
     pub episode_cache: usize,
     /// Where chunks come from. Default recorded.
     pub chunk: ChunkSource,
+    /// Resize camera frames to this side (bilinear) where they differ; `None` keeps them
+    /// as stored. Default `None`.
+    pub image_size: Option<u32>,
 }
 
 impl Default for LoaderConfig {
@@ -107,6 +98,7 @@ impl Default for LoaderConfig {
             decode_images: true,
             episode_cache: 256,
             chunk: ChunkSource::Recorded,
+            image_size: None,
         }
     }
 }
@@ -312,19 +304,15 @@ impl<'a> DecisionLoader<'a> {
             }
         }
         let (images, onset_images) = if self.config.decode_images {
-            let encoded = dataset.read_images(sample.episode_index, &[t, onset_frame])?;
-            let mut now = Vec::with_capacity(encoded.len());
-            let mut onset = Vec::with_capacity(encoded.len());
-            for (camera, frames) in dataset.cameras().iter().zip(encoded) {
-                let at = || Origin::file(dataset.root()).episode(sample.episode_index).field(camera.clone());
-                now.push(
-                    decode_png(camera, &frames[0])
-                        .map_err(|source| DataError::Image { at: at(), source: Box::new(source) })?,
-                );
-                onset.push(
-                    decode_png(camera, &frames[1])
-                        .map_err(|source| DataError::Image { at: at(), source: Box::new(source) })?,
-                );
+            let mut now = Vec::with_capacity(dataset.cameras().len());
+            let mut onset = Vec::with_capacity(dataset.cameras().len());
+            let fit = |image: CameraImage| match self.config.image_size {
+                Some(side) => image.fit_square(side),
+                None => image,
+            };
+            for mut frames in dataset.read_camera_images(sample.episode_index, &[t, onset_frame])? {
+                onset.push(fit(frames.pop().expect("two frames asked")));
+                now.push(fit(frames.pop().expect("two frames asked")));
             }
             (now, onset)
         } else {
@@ -375,27 +363,4 @@ fn proposal_table(dataset: &Dataset, horizon: usize) -> Result<Arc<ProposalTable
         ));
     }
     Ok(table)
-}
-
-/// Decodes PNG bytes into RGB8.
-pub fn decode_png(camera: &str, bytes: &[u8]) -> std::result::Result<CameraImage, image::ImageError> {
-    let image = image::load_from_memory_with_format(bytes, image::ImageFormat::Png)?.into_rgb8();
-    Ok(CameraImage {
-        camera: camera.to_string(),
-        height: image.height(),
-        width: image.width(),
-        rgb: image.into_raw(),
-    })
-}
-
-/// Encodes RGB8 (`[height, width, 3]`) as PNG.
-pub fn encode_png(width: u32, height: u32, rgb: &[u8]) -> std::result::Result<Vec<u8>, image::ImageError> {
-    let mut out = Vec::new();
-    let encoder = image::codecs::png::PngEncoder::new_with_quality(
-        &mut out,
-        image::codecs::png::CompressionType::Fast,
-        image::codecs::png::FilterType::Sub,
-    );
-    image::ImageEncoder::write_image(encoder, rgb, width, height, image::ExtendedColorType::Rgb8)?;
-    Ok(out)
 }

@@ -188,7 +188,7 @@ pub fn run_episode(
             let (choice, softmax) = match (&policy.baseline, &policy.models, &anchor) {
                 (Baseline::Selector, Some(models), Some(anchor)) => {
                     let scores = timed_scores(models, &observation, &command, anchor, &chunk, &mut result)?;
-                    let choice = match sparkvla_model::selector::decide(&scores, &vec![true; scores.len()]) {
+                    let choice = match config.stop.rule.decide(&scores, &vec![true; scores.len()]) {
                         sparkvla_model::selector::Decision::Stop => Choice::Stop,
                         sparkvla_model::selector::Decision::Prefix(n) => Choice::Prefix(n),
                     };

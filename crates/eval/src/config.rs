@@ -3,6 +3,7 @@
 use crate::error::{EvalError, Result};
 use crate::executor::ExecutorNoise;
 use serde::{Deserialize, Serialize};
+use sparkvla_model::DecisionRule;
 use std::path::Path;
 
 /// Everything `collect` and `eval sim` take from the configuration file.
@@ -36,6 +37,8 @@ pub struct StopConfig {
     pub unconfirmed_actions: usize,
     /// What those steps do.
     pub while_unconfirmed: Unconfirmed,
+    /// How the unified selector's scores become STOP or a prefix.
+    pub rule: DecisionRule,
 }
 
 /// What runs while a STOP waits for its confirmation.
@@ -73,6 +76,7 @@ impl Default for SuiteConfig {
                 confirmations: 2,
                 unconfirmed_actions: 4,
                 while_unconfirmed: Unconfirmed::Execute,
+                rule: DecisionRule::StopProbability,
             },
             rollout: RolloutConfig {
                 prefixes: vec![10, 25, 50],

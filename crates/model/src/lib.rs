@@ -32,5 +32,6 @@ pub(crate) mod testing;
 pub use error::ModelError;
 pub use preset::ModelPreset;
 pub use selector::{
-    AnchorCache, Decision, Selector, SelectorConfig, SelectorInput, SelectorOutput, decide, decide_batch,
+    AnchorCache, Decision, DecisionRule, Selector, SelectorConfig, SelectorInput, SelectorOutput, decide,
+    decide_batch,
 };

@@ -255,21 +255,62 @@ pub enum Decision {
     Prefix(usize),
 }
 
-/// Argmax over valid candidates (invalid scores count as −∞). Ties go to the
-/// earlier candidate, so STOP wins a tie with any prefix.
+/// How a decision is read from the scores `s_0..s_H`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DecisionRule {
+    /// The paper's: the argmax over `[STOP, prefix 1..H]`. STOP then wins whenever `s_0`
+    /// beats the best single prefix, even where the prefixes together hold most of the
+    /// softmax mass.
+    #[default]
+    Argmax,
+    /// STOP when the probability the stop loss trains, `σ(s_0 − logsumexp(valid s_1..H))`,
+    /// exceeds 1/2 (STOP against all prefixes together); otherwise the best prefix.
+    StopProbability,
+}
+
+impl DecisionRule {
+    /// The decision over valid candidates (invalid scores count as −∞). Ties go to the
+    /// earlier candidate, so STOP wins a tie with any prefix (under [`Self::StopProbability`],
+    /// a margin of exactly 0).
+    ///
+    /// # Panics
+    /// If `scores` and `valid` differ in length, or `valid[0]` (STOP) is false.
+    pub fn decide(self, scores: &[f32], valid: &[bool]) -> Decision {
+        assert_eq!(scores.len(), valid.len(), "one validity flag per candidate");
+        assert!(valid.first().copied().unwrap_or(false), "STOP is always a valid candidate");
+        let mut best: Option<usize> = None;
+        for (i, (&score, &ok)) in scores.iter().zip(valid).enumerate().skip(1) {
+            if ok && best.is_none_or(|b| score > scores[b]) {
+                best = Some(i);
+            }
+        }
+        let Some(best) = best else { return Decision::Stop };
+        let stop = match self {
+            Self::Argmax => scores[0] >= scores[best],
+            Self::StopProbability => {
+                let max = scores[best];
+                let mass: f32 = scores
+                    .iter()
+                    .zip(valid)
+                    .skip(1)
+                    .filter(|(_, ok)| **ok)
+                    .map(|(s, _)| (s - max).exp())
+                    .sum();
+                // Prefixes all at −∞ hold no mass: STOP, as the argmax's tie rule has it.
+                max == f32::NEG_INFINITY || scores[0] - max >= mass.ln()
+            }
+        };
+        if stop { Decision::Stop } else { Decision::Prefix(best) }
+    }
+}
+
+/// The paper's decision: [`DecisionRule::Argmax`].
 ///
 /// # Panics
 /// If `scores` and `valid` differ in length, or `valid[0]` (STOP) is false.
 pub fn decide(scores: &[f32], valid: &[bool]) -> Decision {
-    assert_eq!(scores.len(), valid.len(), "one validity flag per candidate");
-    assert!(valid.first().copied().unwrap_or(false), "STOP is always a valid candidate");
-    let mut best = 0;
-    for (i, (&score, &ok)) in scores.iter().zip(valid).enumerate().skip(1) {
-        if ok && score > scores[best] {
-            best = i;
-        }
-    }
-    if best == 0 { Decision::Stop } else { Decision::Prefix(best) }
+    DecisionRule::Argmax.decide(scores, valid)
 }
 
 /// [`decide`] for every row of a batch.
@@ -311,5 +352,19 @@ mod tests {
         assert_eq!(decide(&scores, &[true, false, false, false]), Decision::Stop);
         assert_eq!(decide(&[1.0, 1.0, 0.0], &[true, true, true]), Decision::Stop);
         assert_eq!(decide(&[f32::NEG_INFINITY, -5.0], &[true, true]), Decision::Prefix(1));
+    }
+
+    #[test]
+    fn the_stop_probability_weighs_stop_against_all_prefixes_together() {
+        // STOP beats each prefix (argmax stops) but not the three together: 1 < ln 3 + 0.5.
+        let scores = [1.0, 0.5, 0.5, 0.5];
+        assert_eq!(DecisionRule::Argmax.decide(&scores, &[true; 4]), Decision::Stop);
+        assert_eq!(DecisionRule::StopProbability.decide(&scores, &[true; 4]), Decision::Prefix(1));
+        // With one of them invalid, the two left hold less than STOP: ln 2 + 0.5 < 1.3.
+        let scores = [1.3, 0.5, 0.5, 0.5];
+        assert_eq!(DecisionRule::StopProbability.decide(&scores, &[true, true, false, true]), Decision::Stop);
+        assert_eq!(DecisionRule::StopProbability.decide(&scores, &[true; 4]), Decision::Prefix(1));
+        assert_eq!(DecisionRule::StopProbability.decide(&[0.0, 9.0], &[true, false]), Decision::Stop);
+        assert_eq!(DecisionRule::StopProbability.decide(&[-9.0, 0.0, 2.0], &[true; 3]), Decision::Prefix(2));
     }
 }

@@ -24,11 +24,14 @@ pub struct Corpus {
     /// The run's normaliser (its training mix's statistics); `None` normalises each
     /// dataset with its own `stats.json`.
     pub stats: Option<NormStats>,
+    /// The model's image side: camera frames of another size are resized to it.
+    pub image_size: u32,
 }
 
 impl Corpus {
     /// Opens the label set in `dir` and every dataset its manifest names, and checks
-    /// horizon, widths, cameras and image size against `preset`.
+    /// horizon, widths and cameras against `preset` (frames of another size than the
+    /// preset's images are resized as they are read).
     pub fn open(dir: &Path, preset: &ModelPreset) -> Result<Self> {
         if !dir.join("labels.json").is_file() {
             return Err(TrainError::config(
@@ -67,12 +70,11 @@ impl Corpus {
             }
             for camera in dataset.cameras() {
                 let shape = dataset.info().features.get(camera).map(|f| f.shape.clone()).unwrap_or_default();
-                let size = preset.vision.image_size;
-                if shape.len() < 2 || shape[0] != size || shape[1] != size {
+                if shape.len() != 3 || shape[2] != 3 {
                     return Err(TrainError::config(
                         dataset.root(),
                         format!(
-                            "camera `{camera}` has shape {shape:?}, the preset's `model.vision.image_size` is {size}"
+                            "camera `{camera}` has shape {shape:?}; the model takes RGB frames [height, width, 3]"
                         ),
                     ));
                 }
@@ -82,7 +84,13 @@ impl Corpus {
         if labels.table.is_empty() {
             return Err(TrainError::config(dir, "holds no decision samples"));
         }
-        Ok(Self { dir: dir.to_owned(), labels, datasets, stats: None })
+        Ok(Self {
+            dir: dir.to_owned(),
+            labels,
+            datasets,
+            stats: None,
+            image_size: preset.vision.image_size as u32,
+        })
     }
 
     /// A loader over the corpus, its chunks from `chunk`.
@@ -94,6 +102,7 @@ impl Corpus {
                 episode_cache,
                 shared_stats: self.stats.clone(),
                 chunk,
+                image_size: Some(self.image_size),
                 ..LoaderConfig::default()
             },
         )?)

@@ -2,12 +2,13 @@
 //! precision, recall and F1, pairwise ranking accuracy, covering rate, overshoot
 //! and the histogram of chosen candidates, with two threshold-free views of the stop
 //! decision: how well `s_0 − max s_n` (what the argmax compares) and `s_0 − logsumexp s_n`
-//! (what the stop loss trains) separate `y_stop`, and the best accuracy a constant offset
-//! on `s_0` would reach.
+//! (what the stop loss trains) separate `y_stop`, the best accuracy a constant offset
+//! on `s_0` would reach, and the accuracy of the rule that stops on the latter's sign
+//! ([`DecisionRule::StopProbability`]).
 
 use serde::{Deserialize, Serialize};
 use sparkvla_data::labels::Priorities;
-use sparkvla_model::{Decision, decide};
+use sparkvla_model::{Decision, DecisionRule};
 
 /// Running sums over decisions.
 #[derive(Clone, Debug)]
@@ -29,6 +30,8 @@ pub struct OfflineAccumulator {
     margins: Vec<(f32, f32, bool)>,
     /// Samples with no valid prefix (STOP is the only choice) whose `y_stop` is 1.
     forced_right: u64,
+    /// Samples where the stop-probability rule's STOP agrees with `y_stop`.
+    probability_correct: u64,
 }
 
 /// The offline metrics of a label set.
@@ -63,6 +66,10 @@ pub struct OfflineMetrics {
     /// Stop accuracy with the best constant added to `s_0` (an upper bound for a
     /// recalibrated STOP score; reported, never applied).
     pub best_offset_stop_accuracy: f64,
+    /// Stop accuracy of [`DecisionRule::StopProbability`]: STOP when
+    /// `σ(s_0 − logsumexp_n s_n) > ½`.
+    #[serde(default)]
+    pub stop_probability_accuracy: f64,
     /// Chosen candidates: index 0 is STOP, index `n` prefix `n`.
     pub prefix_histogram: Vec<u64>,
 }
@@ -86,13 +93,15 @@ impl OfflineAccumulator {
             histogram: vec![0; horizon + 1],
             margins: Vec::new(),
             forced_right: 0,
+            probability_correct: 0,
         }
     }
 
     /// Adds one decision: the scores `s_0..s_H` and the sample's labels.
     pub fn add(&mut self, scores: &[f32], labels: &Priorities) {
         assert_eq!(scores.len(), self.horizon + 1, "one score per candidate");
-        let decision = decide(scores, &labels.valid);
+        let decision = DecisionRule::Argmax.decide(scores, &labels.valid);
+        let probability_stops = DecisionRule::StopProbability.decide(scores, &labels.valid) == Decision::Stop;
         let chosen = match decision {
             Decision::Stop => 0,
             Decision::Prefix(n) => n,
@@ -109,6 +118,7 @@ impl OfflineAccumulator {
         } else {
             self.forced_right += u64::from(y);
         }
+        self.probability_correct += u64::from(probability_stops == y);
         let stopped = chosen == 0;
         self.stop_positive += u64::from(y);
         self.correct += u64::from(stopped == y);
@@ -155,6 +165,7 @@ impl OfflineAccumulator {
             stop_margin_auc: auc(self.margins.iter().map(|m| (m.0, m.2))),
             stop_logit_auc: auc(self.margins.iter().map(|m| (m.1, m.2))),
             best_offset_stop_accuracy: self.best_offset_accuracy(),
+            stop_probability_accuracy: ratio(self.probability_correct, self.samples),
             prefix_histogram: self.histogram.clone(),
         }
     }
@@ -219,6 +230,10 @@ impl OfflineMetrics {
             ("AUC of s_0 − max s_n for y_stop", format!("{:.3}", self.stop_margin_auc)),
             ("AUC of s_0 − logsumexp s_n for y_stop", format!("{:.3}", self.stop_logit_auc)),
             ("Stop Acc. at the best offset on s_0 (diagnostic)", pct(self.best_offset_stop_accuracy)),
+            (
+                "Stop Acc. of the stop-probability rule (σ(s_0 − logsumexp s_n) > ½)",
+                pct(self.stop_probability_accuracy),
+            ),
         ];
         let mut text = String::from("| metric | value |\n|---|---|\n");
         for (name, value) in rows {
@@ -279,6 +294,15 @@ mod tests {
         assert!((m.stop_accuracy - 2.0 / 3.0).abs() < 1e-12);
         assert_eq!(m.stop_margin_auc, 1.0);
         assert_eq!(m.best_offset_stop_accuracy, 1.0);
+    }
+
+    #[test]
+    fn the_stop_probability_rule_weighs_stop_against_all_prefixes() {
+        // Before the boundary STOP beats each prefix but not the four together.
+        let mut acc = OfflineAccumulator::new(4);
+        acc.add(&[1.0, 0.5, 0.5, 0.5, 0.5], &labels(10, 12));
+        let m = acc.finish();
+        assert_eq!((m.stop_accuracy, m.stop_probability_accuracy), (0.0, 1.0));
     }
 
     #[test]

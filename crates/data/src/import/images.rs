@@ -3,7 +3,7 @@
 //! so a corrupt message is an error, never a panic or an out-of-memory.
 
 use super::messages::{CompressedImage, Image};
-use image::{ImageFormat, RgbImage, imageops};
+use image::{ImageFormat, RgbImage};
 use std::io::Cursor;
 
 /// Largest side accepted, in pixels.
@@ -66,18 +66,10 @@ pub fn decode_compressed(message: &CompressedImage) -> Result<RgbImage, String> 
     Ok(decoded.into_rgb8())
 }
 
-/// Resizes to the dataset's camera size (bilinear); a frame already of that size is kept.
-pub fn fit(image: RgbImage, width: u32, height: u32) -> RgbImage {
-    if image.width() == width && image.height() == height {
-        image
-    } else {
-        imageops::resize(&image, width, height, imageops::FilterType::Triangle)
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::camera::fit;
     use proptest::prelude::*;
 
     fn cases(default: u32) -> u32 {

@@ -7,12 +7,13 @@
 //! segments, and hand the episode to [`DatasetWriter`].
 
 use super::annotations::natural_order;
-use super::images::{decode_compressed, decode_raw, fit};
+use super::images::{decode_compressed, decode_raw};
 use super::map::{EpisodeRule, Event, McapMap, VectorStream};
 use super::messages::{
     CompressedImage, Encoding, Float32MultiArray, Float64MultiArray, Image, JointState, MessageType,
     StringMsg, decode, decode_with_bytes,
 };
+use crate::camera::fit;
 use crate::error::{DataError, Origin, Result, collect_in_order};
 use crate::keys;
 use crate::lerobot::{CameraSpec, DatasetSpec, DatasetWriter, Episode, SegmentSpec};

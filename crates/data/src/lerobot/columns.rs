@@ -43,6 +43,22 @@ pub(crate) fn is_image_struct(data_type: &DataType) -> bool {
     }
 }
 
+/// Appends a scalar float column (float64 or float32) to `out` at full precision, as
+/// timestamps need it.
+pub(crate) fn extend_f64s(column: &ArrayRef, out: &mut Vec<f64>) -> ColumnResult<()> {
+    if column.null_count() > 0 {
+        return Err(format!("{} null rows", column.null_count()));
+    }
+    match column.data_type() {
+        DataType::Float64 => out.extend(column.as_primitive::<Float64Type>().values().iter().copied()),
+        DataType::Float32 => {
+            out.extend(column.as_primitive::<Float32Type>().values().iter().map(|&v| f64::from(v)))
+        }
+        other => return Err(format!("type {}, expected float64", describe(other))),
+    }
+    Ok(())
+}
+
 /// Appends a float vector column (`dim` values per row) to `out`, row-major.
 /// Returns the first row whose length differs from `dim`, as an error.
 pub(crate) fn extend_float_vectors(column: &ArrayRef, dim: usize, out: &mut Vec<f32>) -> ColumnResult<()> {

@@ -12,13 +12,15 @@
 //!
 //! Opening reads only metadata. A data file's footer is read the first time one of its
 //! episodes is needed, and its schema is checked against `info.json` then; an episode read
-//! decodes only the row groups and columns it needs.
+//! decodes only the row groups and columns it needs. Cameras stored as video are decoded
+//! from `videos/…mp4` at the frames asked for ([`crate::video`]).
 
 use super::columns::{
-    describe, extend_float_vectors, extend_image_bytes, extend_ints, is_float_vector, is_image_struct,
-    string_values,
+    describe, extend_f64s, extend_float_vectors, extend_image_bytes, extend_ints, is_float_vector,
+    is_image_struct, string_values,
 };
 use super::info::{CodebaseVersion, Dtype, Info, expand_path_template};
+use crate::camera::{CameraImage, CameraStorage, decode_png};
 use crate::error::{DataError, Origin, Result, collect_in_order};
 use crate::files::files_below;
 use crate::ids::{EpisodeIndex, TaskIndex};
@@ -28,6 +30,7 @@ use crate::proposals::{ProposalTable, read_proposals};
 use crate::record::{RecordMeta, Segment};
 use crate::segments::read_segments;
 use crate::stats::{FeatureStats, Stats};
+use crate::video::{self, VideoPool};
 use arrow::array::{Array, AsArray};
 use arrow::datatypes::DataType;
 use parquet::arrow::ProjectionMask;
@@ -50,6 +53,16 @@ pub struct EpisodeEntry {
     pub tasks: Vec<String>,
     file: usize,
     row_start: usize,
+    /// Per video camera: the mp4 holding the episode and where in it the episode starts.
+    videos: BTreeMap<String, VideoSpan>,
+}
+
+/// Where one episode of one video camera lies.
+#[derive(Clone, Debug, PartialEq)]
+struct VideoSpan {
+    path: PathBuf,
+    /// Seconds from the file's start to the episode's first frame.
+    from_timestamp: f64,
 }
 
 #[derive(Debug)]
@@ -127,6 +140,8 @@ pub struct Dataset {
     cameras: Vec<String>,
     /// `meta/proposals.parquet`, read on first use and shared by every loader after.
     proposals: OnceLock<Option<Arc<ProposalTable>>>,
+    /// Open video decoders, shared by every reader of the dataset.
+    videos: VideoPool,
 }
 
 impl Dataset {
@@ -160,8 +175,7 @@ impl Dataset {
         let position = episodes.iter().enumerate().map(|(i, e)| (e.index, i)).collect();
         let stats_path = root.join(keys::STATS_PATH);
         let stats = stats_path.exists().then(|| Stats::read(&stats_path)).transpose()?;
-        let cameras =
-            info.camera_keys().into_iter().filter(|k| info.features[k].dtype == Dtype::Image).collect();
+        let cameras = info.camera_keys();
         let mut dataset = Self {
             segments: vec![Vec::new(); episodes.len()],
             segment_problems: vec![None; episodes.len()],
@@ -176,6 +190,7 @@ impl Dataset {
             files,
             cameras,
             proposals: OnceLock::new(),
+            videos: VideoPool::default(),
         };
         let sidecar = dataset.root.join(keys::SEGMENTS_PATH);
         if sidecar.exists() {
@@ -298,9 +313,53 @@ impl Dataset {
         Ok(self.proposals.get_or_init(|| table).clone())
     }
 
-    /// Image feature keys, sorted.
+    /// Camera feature keys (image and video), sorted.
     pub fn cameras(&self) -> &[String] {
         &self.cameras
+    }
+
+    /// How `camera` is stored; `None` for a key that is not a camera feature.
+    pub fn camera_storage(&self, camera: &str) -> Option<CameraStorage> {
+        let feature = self.info.features.get(camera)?;
+        match feature.dtype {
+            Dtype::Image => Some(CameraStorage::Image),
+            Dtype::Video => {
+                let text = |key: &str| {
+                    feature
+                        .info
+                        .as_ref()
+                        .and_then(|i| i.get(key))
+                        .and_then(|v| v.as_str())
+                        .unwrap_or_default()
+                        .to_string()
+                };
+                Some(CameraStorage::Video { codec: text("video.codec"), pixel_format: text("video.pix_fmt") })
+            }
+            _ => None,
+        }
+    }
+
+    /// The mp4 holding `episode` of the video camera `camera`.
+    pub fn video_file(&self, episode: EpisodeIndex, camera: &str) -> Result<&Path> {
+        Ok(&self.video_span(episode, camera)?.path)
+    }
+
+    fn video_span(&self, episode: EpisodeIndex, camera: &str) -> Result<&VideoSpan> {
+        self.episode(episode)?.videos.get(camera).ok_or_else(|| {
+            DataError::invalid(
+                Origin::file(self.root.join(keys::INFO_PATH)).episode(episode).field(camera),
+                "not a video camera of this dataset",
+            )
+        })
+    }
+
+    /// Codec, pixel format and size of the video stream that holds `episode` of `camera`,
+    /// as the file itself says.
+    pub fn video_stream(&self, episode: EpisodeIndex, camera: &str) -> Result<video::StreamInfo> {
+        let span = self.video_span(episode, camera)?;
+        self.videos.stream_info(&span.path).map_err(|e| {
+            DataError::invalid(Origin::file(&span.path).episode(episode).field(camera), e.to_string())
+        })
     }
 
     /// Width of `observation.state`.
@@ -560,20 +619,108 @@ impl Dataset {
         Ok(frames)
     }
 
-    /// The encoded (PNG) images of every camera at the given frames of an episode:
-    /// `result[camera][i]` is the image of `cameras()[camera]` at `frames[i]`.
-    pub fn read_images(&self, episode: EpisodeIndex, frames: &[usize]) -> Result<Vec<Vec<Vec<u8>>>> {
-        if self.cameras.is_empty() || frames.is_empty() {
-            return Ok(vec![Vec::new(); self.cameras.len()]);
-        }
+    /// Every camera's image at the given frames of an episode, decoded to RGB8 whatever
+    /// the storage: `result[camera][i]` is `cameras()[camera]` at `frames[i]`.
+    pub fn read_camera_images(
+        &self,
+        episode: EpisodeIndex,
+        frames: &[usize],
+    ) -> Result<Vec<Vec<CameraImage>>> {
         let entry = self.episode(episode)?;
-        if let Some(&bad) = frames.iter().find(|&&f| f >= entry.length as usize) {
-            return Err(DataError::invalid(
-                Origin::file(&self.files[entry.file].path).episode(episode),
+        self.check_frames(entry, frames)?;
+        let stored_as_images: Vec<&str> = self
+            .cameras
+            .iter()
+            .filter(|c| self.camera_storage(c) == Some(CameraStorage::Image))
+            .map(String::as_str)
+            .collect();
+        let mut encoded = self.read_png_columns(episode, frames, &stored_as_images)?.into_iter();
+        let mut out = Vec::with_capacity(self.cameras.len());
+        for camera in &self.cameras {
+            if let Some(span) = entry.videos.get(camera) {
+                out.push(self.decode_video(episode, camera, span, frames)?);
+                continue;
+            }
+            let at =
+                || Origin::file(self.data_file(episode).unwrap_or(&self.root)).episode(episode).field(camera);
+            let pngs = encoded.next().expect("one PNG column per image camera");
+            out.push(
+                pngs.iter()
+                    .map(|bytes| {
+                        decode_png(camera, bytes)
+                            .map_err(|source| DataError::Image { at: at(), source: Box::new(source) })
+                    })
+                    .collect::<Result<_>>()?,
+            );
+        }
+        Ok(out)
+    }
+
+    /// Frames `frames` of `episode` from the camera's mp4: timestamp `from_timestamp + t / fps`
+    /// as LeRobot computes it, within its tolerance.
+    fn decode_video(
+        &self,
+        episode: EpisodeIndex,
+        camera: &str,
+        span: &VideoSpan,
+        frames: &[usize],
+    ) -> Result<Vec<CameraImage>> {
+        let fps = f64::from(self.info.fps);
+        let timestamps: Vec<f64> = frames.iter().map(|&t| span.from_timestamp + t as f64 / fps).collect();
+        let decoded = self.videos.frames(&span.path, &timestamps, video::TOLERANCE_S).map_err(|e| {
+            let frame = match &e {
+                video::VideoError::Missing { requested, .. } => timestamps
+                    .iter()
+                    .position(|t| t == requested)
+                    .map(|i| format!("frame {}: ", frames[i]))
+                    .unwrap_or_default(),
+                video::VideoError::Decode(_) => String::new(),
+            };
+            DataError::invalid(Origin::file(&span.path).episode(episode).field(camera), format!("{frame}{e}"))
+        })?;
+        Ok(decoded
+            .into_iter()
+            .map(|f| CameraImage { camera: camera.to_string(), height: f.height, width: f.width, rgb: f.rgb })
+            .collect())
+    }
+
+    fn check_frames(&self, entry: &EpisodeEntry, frames: &[usize]) -> Result<()> {
+        match frames.iter().find(|&&f| f >= entry.length as usize) {
+            Some(&bad) => Err(DataError::invalid(
+                Origin::file(&self.files[entry.file].path).episode(entry.index),
                 format!("frame {bad} outside the episode (length {})", entry.length),
+            )),
+            None => Ok(()),
+        }
+    }
+
+    /// The encoded (PNG) images of every camera at the given frames of an episode:
+    /// `result[camera][i]` is the image of `cameras()[camera]` at `frames[i]`. Cameras
+    /// stored as video have no encoded images: [`Self::read_camera_images`] decodes them.
+    pub fn read_images(&self, episode: EpisodeIndex, frames: &[usize]) -> Result<Vec<Vec<Vec<u8>>>> {
+        let entry = self.episode(episode)?;
+        if let Some(video) = self.cameras.iter().find(|c| entry.videos.contains_key(*c)) {
+            return Err(DataError::invalid(
+                Origin::file(self.root.join(keys::INFO_PATH)).episode(episode).field(video.clone()),
+                "stored as video: there are no encoded images to read (decode with read_camera_images)",
             ));
         }
-        let mut columns: Vec<&str> = self.cameras.iter().map(String::as_str).collect();
+        self.check_frames(entry, frames)?;
+        let cameras: Vec<&str> = self.cameras.iter().map(String::as_str).collect();
+        self.read_png_columns(episode, frames, &cameras)
+    }
+
+    fn read_png_columns(
+        &self,
+        episode: EpisodeIndex,
+        frames: &[usize],
+        cameras: &[&str],
+    ) -> Result<Vec<Vec<Vec<u8>>>> {
+        if cameras.is_empty() || frames.is_empty() {
+            return Ok(vec![Vec::new(); cameras.len()]);
+        }
+        let entry = self.episode(episode)?;
+        let mut columns: Vec<&str> = cameras.to_vec();
         columns.push(keys::EPISODE_INDEX);
         let batches = self.read_rows(episode, Some(frames), &columns)?;
         let path = &self.files[entry.file].path;
@@ -596,8 +743,8 @@ impl Dataset {
         let mut unique: Vec<usize> = frames.to_vec();
         unique.sort_unstable();
         unique.dedup();
-        let mut out = Vec::with_capacity(self.cameras.len());
-        for camera in &self.cameras {
+        let mut out = Vec::with_capacity(cameras.len());
+        for &camera in cameras {
             let mut bytes = Vec::with_capacity(unique.len());
             for batch in &batches {
                 let column = batch.column_by_name(camera).cloned().ok_or_else(|| {
@@ -646,10 +793,17 @@ fn read_v3_meta(root: &Path, info: &Info) -> Result<Meta> {
         chunk: i64,
         file: i64,
         from: i64,
+        videos: BTreeMap<String, VideoSpan>,
     }
+    let video_keys = video_keys(info);
+    let video_path = video_path_template(root, info, &video_keys)?;
+    let video_columns: Vec<[String; 3]> = video_keys
+        .iter()
+        .map(|k| ["chunk_index", "file_index", "from_timestamp"].map(|c| format!("videos/{k}/{c}")))
+        .collect();
     let mut rows = Vec::new();
     for path in &meta_files {
-        let columns = [
+        let mut columns = vec![
             "episode_index",
             "tasks",
             "length",
@@ -658,6 +812,7 @@ fn read_v3_meta(root: &Path, info: &Info) -> Result<Meta> {
             "dataset_from_index",
             "dataset_to_index",
         ];
+        columns.extend(video_columns.iter().flatten().map(String::as_str));
         for batch in read_parquet(path, Some(&columns))? {
             let int = |name: &str| -> Result<Vec<i64>> {
                 let col = batch.column_by_name(name).ok_or_else(|| {
@@ -679,6 +834,19 @@ fn read_v3_meta(root: &Path, info: &Info) -> Result<Meta> {
                 int("dataset_from_index")?,
                 int("dataset_to_index")?,
             );
+            let mut spans: Vec<(Vec<i64>, Vec<i64>, Vec<f64>)> = Vec::with_capacity(video_keys.len());
+            for [chunk, file, from] in &video_columns {
+                let column = batch.column_by_name(from).ok_or_else(|| {
+                    DataError::invalid(
+                        Origin::file(path).field(from.as_str()),
+                        "column missing from the episodes metadata",
+                    )
+                })?;
+                let mut starts = Vec::new();
+                extend_f64s(column, &mut starts)
+                    .map_err(|r| DataError::invalid(Origin::file(path).field(from.as_str()), r))?;
+                spans.push((int(chunk)?, int(file)?, starts));
+            }
             let tasks = batch
                 .column_by_name("tasks")
                 .map(string_lists)
@@ -695,6 +863,17 @@ fn read_v3_meta(root: &Path, info: &Info) -> Result<Meta> {
                         ),
                     ));
                 }
+                let videos = video_keys
+                    .iter()
+                    .zip(&spans)
+                    .map(|(key, (chunks, files, starts))| {
+                        let rel = expand_path_template(
+                            &video_path.replace("{video_key}", key),
+                            &[("chunk_index", chunks[r] as u64), ("file_index", files[r] as u64)],
+                        );
+                        (key.clone(), VideoSpan { path: root.join(rel), from_timestamp: starts[r] })
+                    })
+                    .collect();
                 rows.push(Row {
                     index: EpisodeIndex(index[r]),
                     length: length[r],
@@ -702,6 +881,7 @@ fn read_v3_meta(root: &Path, info: &Info) -> Result<Meta> {
                     chunk: chunk[r],
                     file: file[r],
                     from: from[r],
+                    videos,
                 });
             }
         }
@@ -741,6 +921,7 @@ fn read_v3_meta(root: &Path, info: &Info) -> Result<Meta> {
                 tasks: r.tasks,
                 file,
                 row_start: (r.from - first) as usize,
+                videos: r.videos,
             }
         })
         .collect();
@@ -766,6 +947,22 @@ fn read_v3_meta(root: &Path, info: &Info) -> Result<Meta> {
         }
     }
     Ok((episodes, files.into_iter().map(|(_, f)| f).collect(), tasks))
+}
+
+/// `info.json`'s `video_path`, which a dataset with video features must have.
+fn video_path_template(root: &Path, info: &Info, video_keys: &[String]) -> Result<String> {
+    match (&info.video_path, video_keys.first()) {
+        (None, Some(key)) => Err(DataError::invalid(
+            Origin::file(root.join(keys::INFO_PATH)).field("video_path"),
+            format!("null, but `{key}` is a video feature"),
+        )),
+        (path, _) => Ok(path.clone().unwrap_or_default()),
+    }
+}
+
+/// The video features of `info`, sorted.
+fn video_keys(info: &Info) -> Vec<String> {
+    info.features.iter().filter(|(_, f)| f.dtype == Dtype::Video).map(|(k, _)| k.clone()).collect()
 }
 
 fn string_lists(column: &arrow::array::ArrayRef) -> std::result::Result<Vec<Vec<String>>, String> {
@@ -812,6 +1009,8 @@ fn read_v21_meta(root: &Path, info: &Info) -> Result<Meta> {
     let mut listed: Vec<V21Episode> = read_jsonl(&episodes_path)?;
     listed.sort_by_key(|e| e.episode_index);
     let chunks = info.chunks_size.max(1);
+    let video_keys = video_keys(info);
+    let video_path = video_path_template(root, info, &video_keys)?;
     let mut files = Vec::with_capacity(listed.len());
     let mut episodes = Vec::with_capacity(listed.len());
     for (file, e) in listed.into_iter().enumerate() {
@@ -827,12 +1026,24 @@ fn read_v21_meta(root: &Path, info: &Info) -> Result<Meta> {
             &[("episode_chunk", index / chunks), ("episode_index", index)],
         );
         files.push(DataFile { path: root.join(rel), metadata: OnceLock::new() });
+        // v2.1 keeps one mp4 per episode and camera, starting at the episode's first frame.
+        let videos = video_keys
+            .iter()
+            .map(|key| {
+                let rel = expand_path_template(
+                    &video_path.replace("{video_key}", key),
+                    &[("episode_chunk", index / chunks), ("episode_index", index)],
+                );
+                (key.clone(), VideoSpan { path: root.join(rel), from_timestamp: 0.0 })
+            })
+            .collect();
         episodes.push(EpisodeEntry {
             index: EpisodeIndex(e.episode_index),
             length: e.length,
             tasks: e.tasks,
             file,
             row_start: 0,
+            videos,
         });
     }
     let tasks = read_jsonl::<V21Task>(&root.join(keys::TASKS_JSONL_PATH))?

@@ -1,0 +1,76 @@
+//! Decoded camera images, whatever the feature's storage: PNG in the parquet (LeRobot's
+//! `image` features) or frames of an mp4 (`video` features, [`crate::video`]).
+
+use image::{RgbImage, imageops};
+
+/// How a camera feature is stored.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum CameraStorage {
+    /// PNG bytes in a `{bytes, path}` struct column of the data parquet.
+    Image,
+    /// Frames of mp4 files under `videos/`, as `info.json` describes them.
+    Video {
+        /// Codec from `info.json` (`av1`, `h264`, `hevc`, …); empty when it does not say.
+        codec: String,
+        /// Pixel format from `info.json` (`yuv420p`, …); empty when it does not say.
+        pixel_format: String,
+    },
+}
+
+/// A decoded camera image.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct CameraImage {
+    /// Feature key.
+    pub camera: String,
+    /// Height in pixels.
+    pub height: u32,
+    /// Width in pixels.
+    pub width: u32,
+    /// `[height, width, 3]` RGB8, row-major.
+    pub rgb: Vec<u8>,
+}
+
+impl CameraImage {
+    /// The image resized to `side × side` as imported camera frames are ([`fit`]); one of
+    /// that size is returned as it is.
+    pub fn fit_square(self, side: u32) -> Self {
+        if self.width == side && self.height == side {
+            return self;
+        }
+        let image = RgbImage::from_raw(self.width, self.height, self.rgb).expect("width × height × 3 bytes");
+        let fitted = fit(image, side, side);
+        Self { camera: self.camera, height: side, width: side, rgb: fitted.into_raw() }
+    }
+}
+
+/// Resizes to `width × height` (bilinear); a frame already of that size is kept.
+pub fn fit(image: RgbImage, width: u32, height: u32) -> RgbImage {
+    if image.width() == width && image.height() == height {
+        image
+    } else {
+        imageops::resize(&image, width, height, imageops::FilterType::Triangle)
+    }
+}
+
+/// Decodes PNG bytes into RGB8.
+pub fn decode_png(camera: &str, bytes: &[u8]) -> Result<CameraImage, image::ImageError> {
+    let image = image::load_from_memory_with_format(bytes, image::ImageFormat::Png)?.into_rgb8();
+    Ok(CameraImage {
+        camera: camera.to_string(),
+        height: image.height(),
+        width: image.width(),
+        rgb: image.into_raw(),
+    })
+}
+
+/// Encodes RGB8 (`[height, width, 3]`) as PNG.
+pub fn encode_png(width: u32, height: u32, rgb: &[u8]) -> Result<Vec<u8>, image::ImageError> {
+    let mut out = Vec::new();
+    let encoder = image::codecs::png::PngEncoder::new_with_quality(
+        &mut out,
+        image::codecs::png::CompressionType::Fast,
+        image::codecs::png::FilterType::Sub,
+    );
+    image::ImageEncoder::write_image(encoder, rgb, width, height, image::ExtendedColorType::Rgb8)?;
+    Ok(out)
+}
