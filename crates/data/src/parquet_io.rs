@@ -10,6 +10,7 @@ use parquet::file::properties::WriterProperties;
 use std::collections::HashMap;
 use std::fs::File;
 use std::path::Path;
+use std::sync::Arc;
 
 /// Options of [`write_parquet`].
 #[derive(Clone, Debug, Default)]
@@ -42,10 +43,18 @@ pub fn write_parquet(path: &Path, batches: &[RecordBatch], options: WriteOptions
     let tmp = path.with_extension("parquet.tmp");
     let file = File::create(&tmp).map_err(|e| DataError::io(&tmp, e))?;
     let parquet_err = |source| DataError::Parquet { at: Origin::file(path), source };
-    let mut writer = ArrowWriter::try_new(file, first.schema(), Some(writer_properties(&options.metadata)))
+    let arrow_err = |source| DataError::Arrow { at: Origin::file(path), source };
+    // pyarrow takes a file's schema metadata from the embedded Arrow schema when there is one
+    // (as this writer embeds it), not from the footer's key-value pairs: the metadata goes in
+    // both, or pandas never sees e.g. the `pandas` index of LeRobot's tasks.parquet.
+    let mut schema_metadata = first.schema().metadata().clone();
+    schema_metadata.extend(options.metadata.clone());
+    let schema = Arc::new(first.schema().as_ref().clone().with_metadata(schema_metadata));
+    let mut writer = ArrowWriter::try_new(file, schema.clone(), Some(writer_properties(&options.metadata)))
         .map_err(parquet_err)?;
     for batch in batches {
-        writer.write(batch).map_err(parquet_err)?;
+        let batch = batch.clone().with_schema(schema.clone()).map_err(arrow_err)?;
+        writer.write(&batch).map_err(parquet_err)?;
     }
     writer.close().map_err(parquet_err)?;
     std::fs::rename(&tmp, path).map_err(|e| DataError::io(path, e))
@@ -66,4 +75,31 @@ pub fn read_parquet(path: &Path, columns: Option<&[&str]>) -> Result<Vec<RecordB
     reader
         .collect::<std::result::Result<Vec<_>, _>>()
         .map_err(|source| DataError::Arrow { at: Origin::file(path), source })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use arrow::array::{ArrayRef, Int64Array};
+
+    #[test]
+    fn metadata_reaches_the_embedded_arrow_schema_that_pyarrow_reads() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("t.parquet");
+        let batch =
+            RecordBatch::try_from_iter([("a", Arc::new(Int64Array::from(vec![1, 2])) as ArrayRef)]).unwrap();
+        let options = WriteOptions { metadata: HashMap::from([("pandas".to_string(), "{}".to_string())]) };
+        write_parquet(&path, &[batch], options).unwrap();
+        let builder = ParquetRecordBatchReaderBuilder::try_new(File::open(&path).unwrap()).unwrap();
+        let footer = builder.metadata().file_metadata().key_value_metadata().unwrap();
+        assert!(footer.iter().any(|kv| kv.key == "pandas" && kv.value.as_deref() == Some("{}")));
+        // The Rust reader merges the footer into the schema it returns; pyarrow does not, so
+        // decode the embedded schema itself.
+        let embedded = footer.iter().find(|kv| kv.key == parquet::arrow::ARROW_SCHEMA_META_KEY).unwrap();
+        use base64::Engine;
+        let ipc =
+            base64::engine::general_purpose::STANDARD.decode(embedded.value.as_deref().unwrap()).unwrap();
+        let schema = arrow_ipc::convert::try_schema_from_ipc_buffer(&ipc).unwrap();
+        assert_eq!(schema.metadata().get("pandas").map(String::as_str), Some("{}"));
+    }
 }

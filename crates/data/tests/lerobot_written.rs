@@ -198,6 +198,28 @@ fn a_timestamp_between_frames_names_the_file_episode_frame_and_nearest_frames() 
     }
 }
 
+/// Writes a segments sidecar for the fixture copied to `root`: one subtask in episode 0,
+/// two in episode 1.
+fn annotate(root: &Path) {
+    use sparkvla_data::segments::write_segments;
+    use sparkvla_data::{FrameIndex, RecordKind, Segment, SegmentIndex};
+    let segment = |episode: i64, index: i64, command: &str, onset: i64, tau: i64| Segment {
+        episode: EpisodeIndex(episode),
+        index: SegmentIndex(index),
+        command: command.into(),
+        onset: FrameIndex(onset),
+        tau: Some(FrameIndex(tau)),
+        success: true,
+        kind: RecordKind::Demo,
+    };
+    let segments = [
+        segment(0, 0, "move right", 0, 14),
+        segment(1, 0, "move on", 0, 6),
+        segment(1, 1, "move further", 6, 14),
+    ];
+    write_segments(&root.join("meta/segments.parquet"), &segments).unwrap();
+}
+
 fn copy_dir(from: &Path, to: &Path) {
     for entry in std::fs::read_dir(from).unwrap() {
         let entry = entry.unwrap();
@@ -213,31 +235,13 @@ fn copy_dir(from: &Path, to: &Path) {
 
 #[test]
 fn decision_samples_of_a_video_dataset_carry_its_frames_at_the_model_size() {
+    use sparkvla_data::SampleId;
     use sparkvla_data::labels::{LabelBuilder, LabelConfig, LabelSet};
     use sparkvla_data::loader::{DecisionLoader, LoaderConfig};
-    use sparkvla_data::segments::write_segments;
-    use sparkvla_data::{FrameIndex, RecordKind, SampleId, Segment, SegmentIndex};
 
     let dir = tempfile::tempdir().unwrap();
     copy_dir(&fixture("av1"), dir.path());
-    let segment = |episode: i64, index: i64, command: &str, onset: i64, tau: i64| Segment {
-        episode: EpisodeIndex(episode),
-        index: SegmentIndex(index),
-        command: command.into(),
-        onset: FrameIndex(onset),
-        tau: Some(FrameIndex(tau)),
-        success: true,
-        kind: RecordKind::Demo,
-    };
-    write_segments(
-        &dir.path().join("meta/segments.parquet"),
-        &[
-            segment(0, 0, "move right", 0, 14),
-            segment(1, 0, "move on", 0, 6),
-            segment(1, 1, "move further", 6, 14),
-        ],
-    )
-    .unwrap();
+    annotate(dir.path());
     let dataset = Dataset::open(dir.path()).unwrap();
     let config = LabelConfig { horizon: 4, ..LabelConfig::default() };
     let report = LabelBuilder::new(&config).build(std::slice::from_ref(&dataset)).unwrap();
@@ -259,5 +263,34 @@ fn decision_samples_of_a_video_dataset_carry_its_frames_at_the_model_size() {
         assert_eq!((image.width, image.height, image.rgb.len()), (32, 32, 32 * 32 * 3));
         let full = frame(&dataset, 1, t).fit_square(32);
         assert_eq!(*image, full, "frame {t}, resized");
+    }
+}
+
+#[test]
+fn a_missing_or_corrupt_video_is_an_error_naming_it_and_labels_need_no_pixels() {
+    use sparkvla_data::labels::{LabelBuilder, LabelConfig};
+    let video = "videos/observation.images.front/chunk-000/file-000.mp4";
+    for damage in ["missing", "truncated", "garbage"] {
+        let dir = tempfile::tempdir().unwrap();
+        copy_dir(&fixture("h264"), dir.path());
+        let path = dir.path().join(video);
+        match damage {
+            "missing" => std::fs::remove_file(&path).unwrap(),
+            "truncated" => {
+                let bytes = std::fs::read(&path).unwrap();
+                std::fs::write(&path, &bytes[..bytes.len() / 3]).unwrap();
+            }
+            _ => std::fs::write(&path, vec![0x5a; 4096]).unwrap(),
+        }
+        annotate(dir.path());
+        let dataset = Dataset::open(dir.path()).unwrap();
+        // Labels read no pixels.
+        let records = LabelBuilder::new(&LabelConfig::default()).build(std::slice::from_ref(&dataset));
+        assert!(records.is_ok(), "{damage}: {:?}", records.err());
+        let error = dataset.read_camera_images(EpisodeIndex(1), &[14]).unwrap_err().to_string();
+        for part in ["file-000.mp4", "episode 1", CAMERA] {
+            assert!(error.contains(part), "{damage}: {part:?} missing from: {error}");
+        }
+        assert_eq!(error.lines().count(), 1, "{damage}: {error}");
     }
 }
