@@ -4,12 +4,13 @@ what sparkvla wrote: every frame's task text, state and action, and every camera
     .venv-lerobot/bin/python scripts/check_lerobot_interop.py SPARKVLA_BINARY WORKDIR
 
 Writes into WORKDIR (which must not exist) a synthetic dataset (`sparkvla dataset synth`) and
-a collected one (`sparkvla collect`, the MuJoCo suite), then for frames spread over each:
+collected ones (`sparkvla collect`, the MuJoCo suite: PNG cameras, and cameras stored as AV1
+and H.264 video with `--video`), then for frames spread over each:
 - `LeRobotDataset[i]["task"]` is the instruction of the frame's episode as sparkvla's
   `meta/episodes` lists it;
 - `observation.state` and `action` equal the values in the data parquet;
 - each camera's image (LeRobot's float in [0, 1] times 255) equals the PNG `sparkvla dataset
-  frame` writes for that frame.
+  frame` writes for that frame (video: both decode the same mp4, within 1 of 255).
 Prints one line per dataset and exits non-zero on the first mismatch.
 """
 
@@ -50,7 +51,9 @@ def check(binary: str, root: Path) -> str:
                 "--frame", str(frame), "--camera", camera, "--out", str(png))
             ours = np.asarray(Image.open(png).convert("RGB"))
             theirs = (item[camera].permute(1, 2, 0).numpy() * 255.0).round().astype(np.uint8)
-            assert np.array_equal(ours, theirs), f"frame {i}: camera {camera} differs"
+            worst = int(np.abs(ours.astype(np.int16) - theirs.astype(np.int16)).max())
+            allowed = 1 if dataset.meta.features[camera]["dtype"] == "video" else 0
+            assert worst <= allowed, f"frame {i}: camera {camera} differs by up to {worst}"
     return f"{root.name}: {len(dataset)} frames, {dataset.meta.total_episodes} episodes, cameras {', '.join(cameras)}: {len(indices)} frames checked, all equal"
 
 
@@ -59,9 +62,12 @@ def main() -> None:
     work.mkdir(parents=True)
     synthetic = work / "synthetic"
     run(binary, "dataset", "synth", "--out", str(synthetic), "--episodes", "3", "--image-size", "32")
-    collected = work / "collected"
-    run(binary, "collect", "--split", "train", "--kind", "demo", "--episodes", "2", "--out", str(collected))
-    for root in (synthetic, collected):
+    roots = [synthetic]
+    for name, video in [("collected", []), ("collected-av1", ["--video", "av1"]), ("collected-h264", ["--video", "h264"])]:
+        root = work / name
+        run(binary, "collect", "--split", "train", "--kind", "demo", "--episodes", "2", "--out", str(root), *video)
+        roots.append(root)
+    for root in roots:
         print(check(binary, root))
 
 

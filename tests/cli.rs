@@ -198,6 +198,16 @@ fn import_mcap_then_labels() {
     let labels = dir.path().join("labels").display().to_string();
     let built = ok(&["labels", "build", "--dataset", &data, "--out", &labels]);
     assert!(built.contains("wrote 260 decision samples"), "{built}");
+    // The same recordings with the cameras stored as video.
+    let video = dir.path().join("video").display().to_string();
+    ok(&["import", "mcap", "--input", &recordings, "--map", &map_arg, "--out", &video, "--video", "av1"]);
+    let info = ok(&["dataset", "info", "--dataset", &video]);
+    assert!(info.contains("camera observation.images.cam0: video, av1 yuv420p"), "{info}");
+    let mut vp9 = import.to_vec();
+    vp9.extend(["--video", "vp9"]);
+    let refused = sparkvla(&vp9);
+    let err = String::from_utf8(refused.stderr).unwrap();
+    assert!(!refused.status.success() && err.contains("unknown codec \"vp9\""), "{err}");
 
     std::fs::write(&map, shipped.replace("fps = 20", "fps = 20\nfsp = 3")).unwrap();
     let err = fails(&import);

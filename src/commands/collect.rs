@@ -1,5 +1,6 @@
 //! `sparkvla collect`: record demonstrations or rollouts of the MuJoCo suite.
 
+use sparkvla_data::video::VideoCodec;
 use std::path::PathBuf;
 
 use anyhow::{Context, bail};
@@ -44,6 +45,10 @@ pub struct CollectArgs {
     /// (default: the paper's values, as in configs/labels.toml).
     #[arg(long, value_name = "LABELS_TOML")]
     labels_config: Option<PathBuf>,
+    /// Store the cameras as video with this codec (`av1`, LeRobot's default, or `h264`),
+    /// in LeRobot's v3.0 video layout, instead of PNG images.
+    #[arg(long, value_name = "CODEC", value_parser = crate::commands::video_codec)]
+    video: Option<VideoCodec>,
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -67,6 +72,7 @@ pub fn run(args: CollectArgs) -> anyhow::Result<()> {
         },
         episodes: args.episodes,
         image_size: args.image_size,
+        video: args.video,
         workers: args.workers.unwrap_or_else(crate::commands::cores),
         suite,
         labels: match &args.labels_config {

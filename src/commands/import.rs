@@ -4,6 +4,7 @@ use crate::progress;
 use clap::{Args, Subcommand, ValueEnum};
 use sparkvla_data::import::annotations::{self, SidecarMode};
 use sparkvla_data::import::{McapImporter, McapMap, mcap_files};
+use sparkvla_data::video::VideoCodec;
 use sparkvla_data::{Dataset, EpisodeIndex, RecordKind};
 use std::path::PathBuf;
 
@@ -29,6 +30,10 @@ pub struct McapArgs {
     /// Dataset clock in frames per second, instead of the map's.
     #[arg(long)]
     fps: Option<u32>,
+    /// Store the cameras as video with this codec (`av1`, LeRobot's default, or `h264`)
+    /// instead of PNG images.
+    #[arg(long, value_name = "CODEC", value_parser = crate::commands::video_codec)]
+    video: Option<VideoCodec>,
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -91,6 +96,9 @@ fn mcap(args: McapArgs) -> anyhow::Result<()> {
     let mut importer = McapImporter::new(&map).on_file(&tick);
     if let Some(fps) = args.fps {
         importer = importer.fps(fps);
+    }
+    if let Some(codec) = args.video {
+        importer = importer.video(codec);
     }
     let report = importer.import(&files, &args.out);
     bar.finish_and_clear();

@@ -15,3 +15,9 @@ pub mod train;
 pub fn cores() -> usize {
     std::thread::available_parallelism().map_or(1, usize::from)
 }
+
+/// Parses `--video`'s codec.
+pub fn video_codec(text: &str) -> Result<sparkvla_data::video::VideoCodec, String> {
+    sparkvla_data::video::VideoCodec::parse(text)
+        .ok_or_else(|| format!("unknown codec {text:?} (expected av1 or h264)"))
+}

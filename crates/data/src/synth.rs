@@ -115,7 +115,7 @@ pub fn camera_keys(cameras: usize) -> Vec<String> {
 pub fn spec(config: &SynthConfig) -> DatasetSpec {
     let cameras = camera_keys(config.cameras)
         .into_iter()
-        .map(|key| CameraSpec { key, height: config.image_size, width: config.image_size })
+        .map(|key| CameraSpec { key, height: config.image_size, width: config.image_size, video: None })
         .collect();
     let mut spec = DatasetSpec::new(config.fps, config.state_dim, config.action_dim, cameras);
     spec.robot_type = "synthetic".into();

@@ -40,7 +40,7 @@ pub struct RgbFrame {
 pub enum VideoError {
     /// FFmpeg refused the file or a packet.
     #[error("{0}")]
-    Decode(String),
+    Ffmpeg(String),
     /// No decoded frame lies within the tolerance of a timestamp.
     #[error(
         "no frame within {tolerance_s} s of {requested:.6} s (nearest decoded: {nearest}); the video and the data's timestamps disagree"
@@ -57,7 +57,7 @@ pub enum VideoError {
 
 impl From<ffmpeg::Error> for VideoError {
     fn from(e: ffmpeg::Error) -> Self {
-        Self::Decode(e.to_string())
+        Self::Ffmpeg(e.to_string())
     }
 }
 
@@ -110,7 +110,7 @@ impl VideoReader {
         let stream = input
             .streams()
             .best(ffmpeg::media::Type::Video)
-            .ok_or_else(|| VideoError::Decode("no video stream".into()))?;
+            .ok_or_else(|| VideoError::Ffmpeg("no video stream".into()))?;
         let index = stream.index();
         let time_base = f64::from(stream.time_base());
         let decoder =
@@ -310,5 +310,189 @@ impl VideoPool {
                 readers.push(reader);
             }
         }
+    }
+}
+
+/// The codecs sparkvla writes camera streams with, as LeRobot does.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum VideoCodec {
+    /// AV1 through SVT-AV1, LeRobot's default since 0.3 (`libsvtav1`, preset 12).
+    Av1,
+    /// H.264 through x264.
+    H264,
+}
+
+impl VideoCodec {
+    /// The FFmpeg encoder.
+    fn encoder(self) -> &'static str {
+        match self {
+            Self::Av1 => "libsvtav1",
+            Self::H264 => "libx264",
+        }
+    }
+
+    /// The name `info.json` gives it (`video.codec`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Av1 => "av1",
+            Self::H264 => "h264",
+        }
+    }
+
+    /// Parses `av1` or `h264`.
+    pub fn parse(text: &str) -> Option<Self> {
+        match text {
+            "av1" => Some(Self::Av1),
+            "h264" => Some(Self::H264),
+            _ => None,
+        }
+    }
+}
+
+/// LeRobot's encoding settings (`encode_video_frames`): a keyframe every 2 frames, so any
+/// frame decodes after at most one other, and CRF 30.
+const GOP: u32 = 2;
+const CRF: &str = "30";
+/// The pixel format LeRobot writes.
+pub const PIXEL_FORMAT: &str = "yuv420p";
+
+/// Writes RGB frames to an mp4 as LeRobot's writer does: `yuv420p`, one frame per `1 / fps`
+/// from timestamp 0.
+pub struct VideoEncoder {
+    output: ffmpeg::format::context::Output,
+    encoder: ffmpeg::encoder::Video,
+    scaler: ffmpeg::software::scaling::Context,
+    stream: usize,
+    time_base: ffmpeg::Rational,
+    width: u32,
+    height: u32,
+    frames: i64,
+    bytes: u64,
+}
+
+impl std::fmt::Debug for VideoEncoder {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("VideoEncoder").field("frames", &self.frames).field("bytes", &self.bytes).finish()
+    }
+}
+
+impl VideoEncoder {
+    /// Creates `path` (its folder must exist) for `width × height` frames at `fps`.
+    pub fn create(
+        path: &Path,
+        codec: VideoCodec,
+        width: u32,
+        height: u32,
+        fps: u32,
+    ) -> Result<Self, VideoError> {
+        init();
+        let mut output = ffmpeg::format::output(&path)?;
+        let global_header = output.format().flags().contains(ffmpeg::format::Flags::GLOBAL_HEADER);
+        let found = ffmpeg::encoder::find_by_name(codec.encoder())
+            .ok_or_else(|| VideoError::Ffmpeg(format!("this FFmpeg has no {} encoder", codec.encoder())))?;
+        let time_base = ffmpeg::Rational(1, fps as i32);
+        let mut stream = output.add_stream(found)?;
+        let stream_index = stream.index();
+        let mut encoder = ffmpeg::codec::context::Context::new_with_codec(found).encoder().video()?;
+        encoder.set_width(width);
+        encoder.set_height(height);
+        encoder.set_format(ffmpeg::format::Pixel::YUV420P);
+        encoder.set_time_base(time_base);
+        encoder.set_frame_rate(Some(ffmpeg::Rational(fps as i32, 1)));
+        encoder.set_gop(GOP);
+        // No frame reordering, as LeRobot's own files have (I and P frames only): a seek to
+        // the keyframe before a timestamp then always lands at or before it.
+        encoder.set_max_b_frames(0);
+        if global_header {
+            encoder.set_flags(ffmpeg::codec::Flags::GLOBAL_HEADER);
+        }
+        let mut options = ffmpeg::Dictionary::new();
+        options.set("crf", CRF);
+        if codec == VideoCodec::Av1 {
+            options.set("preset", "12");
+        }
+        let encoder = encoder.open_with(options)?;
+        stream.set_parameters(&encoder);
+        stream.set_time_base(time_base);
+        output.write_header()?;
+        let scaler = ffmpeg::software::scaling::Context::get(
+            ffmpeg::format::Pixel::RGB24,
+            width,
+            height,
+            ffmpeg::format::Pixel::YUV420P,
+            width,
+            height,
+            ffmpeg::software::scaling::Flags::BILINEAR,
+        )?;
+        Ok(Self {
+            output,
+            encoder,
+            scaler,
+            stream: stream_index,
+            time_base,
+            width,
+            height,
+            frames: 0,
+            bytes: 0,
+        })
+    }
+
+    /// Appends one frame, RGB8 `[height, width, 3]`.
+    pub fn push(&mut self, rgb: &[u8]) -> Result<(), VideoError> {
+        let row = self.width as usize * 3;
+        if rgb.len() != row * self.height as usize {
+            return Err(VideoError::Ffmpeg(format!(
+                "a frame of {} bytes, {}×{} RGB needs {}",
+                rgb.len(),
+                self.width,
+                self.height,
+                row * self.height as usize
+            )));
+        }
+        let mut source = ffmpeg::frame::Video::new(ffmpeg::format::Pixel::RGB24, self.width, self.height);
+        let stride = source.stride(0);
+        for (y, line) in rgb.chunks_exact(row).enumerate() {
+            source.data_mut(0)[y * stride..y * stride + row].copy_from_slice(line);
+        }
+        let mut frame = ffmpeg::frame::Video::empty();
+        self.scaler.run(&source, &mut frame)?;
+        frame.set_pts(Some(self.frames));
+        self.encoder.send_frame(&frame)?;
+        self.frames += 1;
+        self.drain()
+    }
+
+    /// Frames written so far.
+    pub fn frames(&self) -> i64 {
+        self.frames
+    }
+
+    /// Encoded bytes written so far (the container's own few bytes aside).
+    pub fn bytes(&self) -> u64 {
+        self.bytes
+    }
+
+    /// Flushes the encoder and closes the file.
+    pub fn finish(mut self) -> Result<(), VideoError> {
+        self.encoder.send_eof()?;
+        self.drain()?;
+        self.output.write_trailer()?;
+        Ok(())
+    }
+
+    fn drain(&mut self) -> Result<(), VideoError> {
+        let stream_base = self.output.stream(self.stream).map(|s| s.time_base()).unwrap_or(self.time_base);
+        let mut packet = ffmpeg::Packet::empty();
+        while self.encoder.receive_packet(&mut packet).is_ok() {
+            packet.set_stream(self.stream);
+            // One frame long: without a duration the mp4 muxer gives the last sample none, and
+            // demuxers drop it.
+            packet.set_duration(1);
+            packet.rescale_ts(self.time_base, stream_base);
+            self.bytes += packet.size() as u64;
+            packet.write_interleaved(&mut self.output)?;
+        }
+        Ok(())
     }
 }

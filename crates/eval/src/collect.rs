@@ -26,6 +26,7 @@ use sparkvla_data::labels::{LabelConfig, decision_range};
 use sparkvla_data::lerobot::{CameraSpec, DatasetSpec, DatasetWriter, Episode, SegmentSpec};
 use sparkvla_data::loader::encode_png;
 use sparkvla_data::proposals::Proposal;
+use sparkvla_data::video::VideoCodec;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -43,6 +44,8 @@ pub struct CollectOptions {
     pub episodes: usize,
     /// Image side in pixels (the preset's `model.vision.image_size`).
     pub image_size: u32,
+    /// The codec of cameras stored as video; `None` stores PNG images.
+    pub video: Option<VideoCodec>,
     /// Worker threads.
     pub workers: usize,
     /// The suite settings.
@@ -69,11 +72,11 @@ pub struct CollectSummary {
     pub segments: usize,
 }
 
-/// The dataset layout of the suite at `image_size`.
-pub fn dataset_spec(image_size: u32) -> DatasetSpec {
+/// The dataset layout of the suite at `image_size`, its cameras stored as `video` or PNG.
+pub fn dataset_spec(image_size: u32, video: Option<VideoCodec>) -> DatasetSpec {
     let cameras = CAMERA_KEYS
         .iter()
-        .map(|key| CameraSpec { key: (*key).to_string(), height: image_size, width: image_size })
+        .map(|key| CameraSpec { key: (*key).to_string(), height: image_size, width: image_size, video })
         .collect();
     let mut spec = DatasetSpec::new(20, STATE_DIM, ACTION_DIM, cameras);
     spec.robot_type = "robocerebra-mini-gripper".into();
@@ -96,7 +99,7 @@ pub fn collect(out: &Path, options: &CollectOptions, progress: &(dyn Fn() + Sync
     if options.episodes == 0 {
         return Err(EvalError::Invalid("--episodes must be at least 1".into()));
     }
-    let mut writer = DatasetWriter::create(out, dataset_spec(options.image_size))?;
+    let mut writer = DatasetWriter::create(out, dataset_spec(options.image_size, options.video))?;
     let mut summary = CollectSummary {
         root: out.to_owned(),
         episodes: 0,

@@ -150,6 +150,7 @@ fn collected_demonstrations_mark_each_goal_and_rollouts_include_mistakes() {
         kind: sparkvla_data::RecordKind::Demo,
         episodes: 4,
         image_size: 32,
+        video: None,
         workers: 2,
         suite: SuiteConfig::default(),
         labels: LabelConfig::default(),
@@ -191,6 +192,59 @@ fn collected_demonstrations_mark_each_goal_and_rollouts_include_mistakes() {
     let differ = after.iter().filter(|(p, r)| p.chunk != r.chunk).count();
     assert!(differ * 10 >= after.len() * 9, "{differ} of {} post-boundary chunks differ", after.len());
     assert!(proposed.iter().all(|p| p.chunk.len() == config.horizon * sparkvla_eval::sim::ACTION_DIM));
+}
+
+#[test]
+fn cameras_collected_as_video_decode_close_to_the_same_episodes_collected_as_png() {
+    use sparkvla_data::camera::CameraStorage;
+    use sparkvla_data::video::VideoCodec;
+    let dir = tempfile::tempdir().unwrap();
+    let mut options = CollectOptions {
+        split: Split::Train,
+        kind: sparkvla_data::RecordKind::Demo,
+        episodes: 2,
+        image_size: 64,
+        video: None,
+        workers: 2,
+        suite: SuiteConfig::default(),
+        labels: LabelConfig::default(),
+    };
+    collect(&dir.path().join("png"), &options, &|| {}).unwrap();
+    for codec in [VideoCodec::Av1, VideoCodec::H264] {
+        options.video = Some(codec);
+        let root = dir.path().join(codec.name());
+        collect(&root, &options, &|| {}).unwrap();
+        let (png, video) = (
+            sparkvla_data::Dataset::open(dir.path().join("png")).unwrap(),
+            sparkvla_data::Dataset::open(&root).unwrap(),
+        );
+        let camera = &video.cameras()[0];
+        assert_eq!(
+            video.camera_storage(camera),
+            Some(CameraStorage::Video { codec: codec.name().into(), pixel_format: "yuv420p".into() })
+        );
+        assert_eq!(video.video_stream(sparkvla_data::EpisodeIndex(1), camera).unwrap().codec, codec.name());
+        for episode in video.episodes() {
+            let last = episode.length as usize - 1;
+            let frames = [0, last / 2, last];
+            let ours = video.read_camera_images(episode.index, &frames).unwrap();
+            let reference = png.read_camera_images(episode.index, &frames).unwrap();
+            let error = |a: &sparkvla_data::camera::CameraImage, b: &sparkvla_data::camera::CameraImage| {
+                a.rgb.iter().zip(&b.rgb).map(|(&x, &y)| f64::from(x.abs_diff(y))).sum::<f64>()
+                    / a.rgb.len() as f64
+            };
+            // LeRobot's CRF 30 on 64² frames: AV1 keeps them within ~4 of 255, x264 within ~7.
+            let bound = if codec == VideoCodec::Av1 { 6.0 } else { 10.0 };
+            for (a, b) in ours.iter().flatten().zip(reference.iter().flatten()) {
+                let mean = error(a, b);
+                assert!(mean < bound, "{codec:?} episode {:?}: mean error {mean:.2} on 0–255", episode.index);
+            }
+            // The right frames: the last is closer to its own PNG than to the first frame's.
+            for (ours, reference) in ours.iter().zip(&reference) {
+                assert!(error(&ours[2], &reference[2]) < error(&ours[2], &reference[0]));
+            }
+        }
+    }
 }
 
 #[test]

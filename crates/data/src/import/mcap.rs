@@ -18,6 +18,7 @@ use crate::error::{DataError, Origin, Result, collect_in_order};
 use crate::keys;
 use crate::lerobot::{CameraSpec, DatasetSpec, DatasetWriter, Episode, SegmentSpec};
 use crate::loader::encode_png;
+use crate::video::VideoCodec;
 use rayon::prelude::*;
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
@@ -116,6 +117,7 @@ fn at_time(time: u64, first: Option<u64>) -> String {
 pub struct McapImporter<'a> {
     map: &'a McapMap,
     fps: u32,
+    video: Option<VideoCodec>,
     on_file: Option<&'a (dyn Fn(u64) + Sync)>,
 }
 
@@ -128,7 +130,13 @@ impl std::fmt::Debug for McapImporter<'_> {
 impl<'a> McapImporter<'a> {
     /// An importer with the map's clock.
     pub fn new(map: &'a McapMap) -> Self {
-        Self { map, fps: map.fps, on_file: None }
+        Self { map, fps: map.fps, video: None, on_file: None }
+    }
+
+    /// Stores the cameras as video with `codec` instead of PNG images.
+    pub fn video(mut self, codec: VideoCodec) -> Self {
+        self.video = Some(codec);
+        self
     }
 
     /// Overrides the map's fps.
@@ -226,6 +234,7 @@ impl<'a> McapImporter<'a> {
                                         key: format!("{}{}", keys::OBS_IMAGES_PREFIX, c.name),
                                         height: c.height,
                                         width: c.width,
+                                        video: self.video,
                                     })
                                     .collect(),
                                 ..state_dim_unknown.clone()

@@ -674,7 +674,7 @@ impl Dataset {
                     .position(|t| t == requested)
                     .map(|i| format!("frame {}: ", frames[i]))
                     .unwrap_or_default(),
-                video::VideoError::Decode(_) => String::new(),
+                video::VideoError::Ffmpeg(_) => String::new(),
             };
             DataError::invalid(Origin::file(&span.path).episode(episode).field(camera), format!("{frame}{e}"))
         })?;

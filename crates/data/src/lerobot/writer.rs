@@ -4,8 +4,11 @@
 //! a data file is closed once it reaches `data_files_size_in_mb` and the next one opened.
 //! The dataset is assembled in `<root>.partial` and renamed to `<root>` by
 //! [`DatasetWriter::finish`], so an interrupted write never looks like a finished dataset.
+//! Cameras stored as video go to one mp4 per camera, encoded as LeRobot encodes them
+//! ([`crate::video::VideoEncoder`]), each episode located by its timestamps in the file.
 
 use super::info::{CodebaseVersion, Dtype, FeatureSpec, Info, expand_path_template};
+use crate::camera::decode_png;
 use crate::error::{DataError, Origin, Result};
 use crate::files::write_json;
 use crate::ids::{EpisodeIndex, FrameIndex, SegmentIndex};
@@ -15,8 +18,10 @@ use crate::proposals::{Proposal, write_proposals};
 use crate::record::{RecordKind, Segment};
 use crate::segments::write_segments;
 use crate::stats::{FeatureStats, Stats};
+use crate::video::{VideoCodec, VideoEncoder};
 use arrow::array::{
-    ArrayRef, BinaryArray, FixedSizeListArray, Float32Array, Int64Array, ListArray, StringArray, StructArray,
+    ArrayRef, BinaryArray, FixedSizeListArray, Float32Array, Float64Array, Int64Array, ListArray,
+    StringArray, StructArray,
 };
 use arrow::buffer::OffsetBuffer;
 use arrow::datatypes::{DataType, Field, Fields, Schema};
@@ -36,7 +41,10 @@ pub const DEFAULT_VIDEO_FILES_SIZE_IN_MB: f64 = 200.0;
 const DATA_PATH: &str = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet";
 const EPISODES_META_PATH: &str = "meta/episodes/chunk-000/file-000.parquet";
 
-/// A camera feature, stored as PNG images in the data files.
+const VIDEO_PATH: &str = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4";
+
+/// A camera feature, stored as PNG images in the data files or, with `video`, as one mp4 per
+/// camera holding many episodes (LeRobot's v3.0 video layout).
 #[derive(Clone, Debug, PartialEq)]
 pub struct CameraSpec {
     /// Full feature key, e.g. `observation.images.agentview`.
@@ -45,6 +53,8 @@ pub struct CameraSpec {
     pub height: u32,
     /// Image width in pixels.
     pub width: u32,
+    /// The codec of a camera stored as video; `None` stores PNG images.
+    pub video: Option<VideoCodec>,
 }
 
 /// What the dataset holds, fixed for all its episodes.
@@ -107,7 +117,8 @@ pub struct Episode {
     pub action: Vec<f32>,
     /// `[T, environment_dim]` row-major; empty when the spec records no environment state.
     pub environment_state: Vec<f32>,
-    /// `images[camera][frame]`: PNG bytes, cameras in [`DatasetSpec::cameras`] order.
+    /// `images[camera][frame]`: PNG bytes, cameras in [`DatasetSpec::cameras`] order (a
+    /// camera stored as video is encoded from them).
     pub images: Vec<Vec<Vec<u8>>>,
     /// Subtasks, in order.
     pub segments: Vec<SegmentSpec>,
@@ -131,6 +142,24 @@ struct EpisodeRow {
     chunk: u64,
     file: u64,
     from: i64,
+    /// Per video camera, in spec order: where the episode lies.
+    videos: Vec<VideoRow>,
+}
+
+/// An episode's place in one camera's mp4 files.
+#[derive(Clone, Copy)]
+struct VideoRow {
+    chunk: u64,
+    file: u64,
+    from_timestamp: f64,
+    to_timestamp: f64,
+}
+
+/// The open mp4 of one video camera.
+struct OpenVideo {
+    encoder: VideoEncoder,
+    chunk: u64,
+    file: u64,
 }
 
 /// Writes a LeRobot v3.0 dataset episode by episode.
@@ -148,6 +177,8 @@ pub struct DatasetWriter {
     proposals: Vec<(i64, Proposal)>,
     numeric: BTreeMap<&'static str, (Vec<f32>, usize)>,
     frames: i64,
+    /// Per camera in spec order: its open mp4, for cameras stored as video.
+    videos: Vec<Option<OpenVideo>>,
     finished: bool,
 }
 
@@ -157,6 +188,7 @@ impl Drop for DatasetWriter {
     fn drop(&mut self) {
         if !self.finished {
             self.current = None;
+            self.videos.clear();
             let _ = std::fs::remove_dir_all(&self.staging);
         }
     }
@@ -207,7 +239,6 @@ impl DatasetWriter {
         Ok(Self {
             root,
             staging,
-            spec,
             schema,
             current: None,
             next_file: (0, 0),
@@ -218,6 +249,8 @@ impl DatasetWriter {
             proposals: Vec::new(),
             numeric,
             frames: 0,
+            videos: std::iter::repeat_with(|| None).take(spec.cameras.len()).collect(),
+            spec,
             finished: false,
         })
     }
@@ -317,6 +350,7 @@ impl DatasetWriter {
             }
         };
         let from = self.frames;
+        let videos = self.write_videos(episode, index, length)?;
         let batch = self.episode_batch(episode, index.get(), task_index, from, length)?;
         let (chunk, file) = self.write_batch(&batch)?;
         self.record_numeric(episode, index.get(), task_index, from, length);
@@ -327,11 +361,91 @@ impl DatasetWriter {
             chunk,
             file,
             from,
+            videos,
         });
         self.segments.extend(segments);
         self.proposals.extend(episode.proposals.iter().map(|p| (index.get(), p.clone())));
         self.frames += length as i64;
         Ok(index)
+    }
+
+    /// Encodes the episode's frames of every video camera; returns where they lie. A camera's
+    /// file is closed and the next begun once it passes LeRobot's `video_files_size_in_mb`.
+    fn write_videos(
+        &mut self,
+        episode: &Episode,
+        index: EpisodeIndex,
+        length: usize,
+    ) -> Result<Vec<VideoRow>> {
+        let fps = self.spec.fps;
+        let limit = (DEFAULT_VIDEO_FILES_SIZE_IN_MB * 1024.0 * 1024.0) as u64;
+        let mut rows = Vec::new();
+        for (c, camera) in self.spec.cameras.iter().enumerate() {
+            let Some(codec) = camera.video else { continue };
+            let next = match &self.videos[c] {
+                Some(open) if open.encoder.bytes() >= limit => {
+                    Some(self.next_video_file(open.chunk, open.file))
+                }
+                Some(_) => None,
+                None => Some((0, 0)),
+            };
+            if let Some((chunk, file)) = next {
+                if let Some(full) = self.videos[c].take() {
+                    let path = self.video_path(&camera.key, full.chunk, full.file);
+                    full.encoder
+                        .finish()
+                        .map_err(|e| DataError::invalid(Origin::file(&path), e.to_string()))?;
+                }
+                let path = self.video_path(&camera.key, chunk, file);
+                if let Some(parent) = path.parent() {
+                    std::fs::create_dir_all(parent).map_err(|e| DataError::io(parent, e))?;
+                }
+                let encoder = VideoEncoder::create(&path, codec, camera.width, camera.height, fps)
+                    .map_err(|e| DataError::invalid(Origin::file(&path).field(&camera.key), e.to_string()))?;
+                self.videos[c] = Some(OpenVideo { encoder, chunk, file });
+            }
+            let open = self.videos[c].as_mut().expect("opened above");
+            let path = self.staging.join(expand_path_template(
+                &VIDEO_PATH.replace("{video_key}", &camera.key),
+                &[("chunk_index", open.chunk), ("file_index", open.file)],
+            ));
+            let at = || Origin::file(&path).episode(index).field(&camera.key);
+            let from_timestamp = open.encoder.frames() as f64 / f64::from(fps);
+            for (t, png) in episode.images[c].iter().enumerate() {
+                let image = decode_png(&camera.key, png)
+                    .map_err(|source| DataError::Image { at: at(), source: Box::new(source) })?;
+                if (image.width, image.height) != (camera.width, camera.height) {
+                    return Err(DataError::invalid(
+                        at(),
+                        format!(
+                            "frame {t} is {}×{}, the camera is {}×{}",
+                            image.width, image.height, camera.width, camera.height
+                        ),
+                    ));
+                }
+                open.encoder
+                    .push(&image.rgb)
+                    .map_err(|e| DataError::invalid(at(), format!("frame {t}: {e}")))?;
+            }
+            rows.push(VideoRow {
+                chunk: open.chunk,
+                file: open.file,
+                from_timestamp,
+                to_timestamp: from_timestamp + length as f64 / f64::from(fps),
+            });
+        }
+        Ok(rows)
+    }
+
+    fn next_video_file(&self, chunk: u64, file: u64) -> (u64, u64) {
+        if file + 1 >= self.spec.chunks_size { (chunk + 1, 0) } else { (chunk, file + 1) }
+    }
+
+    fn video_path(&self, key: &str, chunk: u64, file: u64) -> PathBuf {
+        self.staging.join(expand_path_template(
+            &VIDEO_PATH.replace("{video_key}", key),
+            &[("chunk_index", chunk), ("file_index", file)],
+        ))
     }
 
     /// Every proposal names a segment and a frame of the episode, holds finite whole
@@ -390,8 +504,10 @@ impl DatasetWriter {
         if !self.spec.environment_names.is_empty() {
             columns.push(float_vectors(&episode.environment_state, self.spec.environment_names.len()));
         }
-        for images in &episode.images {
-            columns.push(image_structs(images));
+        for (camera, images) in self.spec.cameras.iter().zip(&episode.images) {
+            if camera.video.is_none() {
+                columns.push(image_structs(images));
+            }
         }
         columns.extend([
             Arc::new(Float32Array::from_iter_values((0..length).map(|i| i as f32 / fps))) as ArrayRef,
@@ -473,6 +589,12 @@ impl DatasetWriter {
             return Err(DataError::invalid(Origin::file(&self.root), "no episodes were added"));
         }
         self.close_file()?;
+        for (camera, open) in self.spec.cameras.iter().zip(std::mem::take(&mut self.videos)) {
+            if let Some(open) = open {
+                let path = self.video_path(&camera.key, open.chunk, open.file);
+                open.encoder.finish().map_err(|e| DataError::invalid(Origin::file(&path), e.to_string()))?;
+            }
+        }
         let meta = |rel: &str| self.staging.join(rel);
 
         let ep = &self.episodes;
@@ -485,18 +607,34 @@ impl DatasetWriter {
         let int_column = |f: &dyn Fn(&EpisodeRow) -> i64| {
             Arc::new(Int64Array::from_iter_values(ep.iter().map(f))) as ArrayRef
         };
-        let episodes_batch = RecordBatch::try_from_iter(vec![
-            ("episode_index", int_column(&|e| e.index)),
-            ("tasks", Arc::new(tasks_list) as ArrayRef),
-            ("length", int_column(&|e| e.length)),
-            ("data/chunk_index", int_column(&|e| e.chunk as i64)),
-            ("data/file_index", int_column(&|e| e.file as i64)),
-            ("dataset_from_index", int_column(&|e| e.from)),
-            ("dataset_to_index", int_column(&|e| e.from + e.length)),
-            ("meta/episodes/chunk_index", int_column(&|_| 0)),
-            ("meta/episodes/file_index", int_column(&|_| 0)),
-        ])
-        .map_err(|source| DataError::Arrow { at: Origin::file(meta(EPISODES_META_PATH)), source })?;
+        let mut columns: Vec<(String, ArrayRef)> = vec![
+            ("episode_index".into(), int_column(&|e| e.index)),
+            ("tasks".into(), Arc::new(tasks_list) as ArrayRef),
+            ("length".into(), int_column(&|e| e.length)),
+            ("data/chunk_index".into(), int_column(&|e| e.chunk as i64)),
+            ("data/file_index".into(), int_column(&|e| e.file as i64)),
+            ("dataset_from_index".into(), int_column(&|e| e.from)),
+            ("dataset_to_index".into(), int_column(&|e| e.from + e.length)),
+        ];
+        let video_keys: Vec<&str> =
+            self.spec.cameras.iter().filter(|c| c.video.is_some()).map(|c| c.key.as_str()).collect();
+        for (v, key) in video_keys.iter().enumerate() {
+            let float_column = |f: &dyn Fn(&VideoRow) -> f64| {
+                Arc::new(Float64Array::from_iter_values(ep.iter().map(|e| f(&e.videos[v])))) as ArrayRef
+            };
+            columns.extend([
+                (format!("videos/{key}/chunk_index"), int_column(&|e| e.videos[v].chunk as i64)),
+                (format!("videos/{key}/file_index"), int_column(&|e| e.videos[v].file as i64)),
+                (format!("videos/{key}/from_timestamp"), float_column(&|r| r.from_timestamp)),
+                (format!("videos/{key}/to_timestamp"), float_column(&|r| r.to_timestamp)),
+            ]);
+        }
+        columns.extend([
+            ("meta/episodes/chunk_index".into(), int_column(&|_| 0)),
+            ("meta/episodes/file_index".into(), int_column(&|_| 0)),
+        ]);
+        let episodes_batch = RecordBatch::try_from_iter(columns)
+            .map_err(|source| DataError::Arrow { at: Origin::file(meta(EPISODES_META_PATH)), source })?;
         write_parquet(&meta(EPISODES_META_PATH), &[episodes_batch], WriteOptions::default())?;
 
         // pandas reads `task` back as the index, as LeRobot's own tasks.parquet has it.
@@ -545,7 +683,7 @@ impl DatasetWriter {
             fps: self.spec.fps,
             splits: BTreeMap::from([("train".to_string(), format!("0:{}", ep.len()))]),
             data_path: DATA_PATH.to_string(),
-            video_path: None,
+            video_path: self.spec.cameras.iter().any(|c| c.video.is_some()).then(|| VIDEO_PATH.to_string()),
             features: features(&self.spec),
             extra: BTreeMap::new(),
         };
@@ -578,7 +716,13 @@ fn data_schema(spec: &DatasetSpec) -> Arc<Schema> {
     if !spec.environment_names.is_empty() {
         fields.push(Field::new(keys::OBS_ENV_STATE, vector(spec.environment_names.len()), false));
     }
-    fields.extend(spec.cameras.iter().map(|c| Field::new(&c.key, image_struct_type(), false)));
+    // Video cameras live in their mp4 files, not in the data parquet.
+    fields.extend(
+        spec.cameras
+            .iter()
+            .filter(|c| c.video.is_none())
+            .map(|c| Field::new(&c.key, image_struct_type(), false)),
+    );
     fields.extend([
         Field::new(keys::TIMESTAMP, DataType::Float32, false),
         Field::new(keys::FRAME_INDEX, DataType::Int64, false),
@@ -617,14 +761,25 @@ fn features(spec: &DatasetSpec) -> BTreeMap<String, FeatureSpec> {
         out.insert(key.to_string(), feature(Dtype::Int64, vec![1], serde_json::Value::Null));
     }
     for camera in &spec.cameras {
-        out.insert(
-            camera.key.clone(),
-            feature(
-                Dtype::Image,
-                vec![camera.height as usize, camera.width as usize, 3],
-                serde_json::json!(["height", "width", "channel"]),
-            ),
-        );
+        let shape = vec![camera.height as usize, camera.width as usize, 3];
+        let entry = match camera.video {
+            None => feature(Dtype::Image, shape, serde_json::json!(["height", "width", "channel"])),
+            // The block LeRobot writes for its own video features.
+            Some(codec) => FeatureSpec {
+                info: Some(serde_json::json!({
+                    "video.height": camera.height,
+                    "video.width": camera.width,
+                    "video.codec": codec.name(),
+                    "video.pix_fmt": crate::video::PIXEL_FORMAT,
+                    "video.is_depth_map": false,
+                    "video.fps": spec.fps,
+                    "video.channels": 3,
+                    "has_audio": false,
+                })),
+                ..feature(Dtype::Video, shape, serde_json::json!(["height", "width", "channels"]))
+            },
+        };
+        out.insert(camera.key.clone(), entry);
     }
     out
 }
