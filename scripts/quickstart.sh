@@ -28,8 +28,12 @@ elapsed "collecting"
 "$bin" collect --split train --kind rollout --episodes 120 --out "$run/rollouts"
 "$bin" collect --split val --kind demo --episodes 8 --out "$run/demos-val"
 "$bin" collect --split val --kind rollout --episodes 8 --out "$run/rollouts-val"
-"$bin" labels build --dataset "$run/demos" --dataset "$run/rollouts" --out "$run/labels" --config configs/labels.toml
-"$bin" labels build --dataset "$run/demos-val" --dataset "$run/rollouts-val" --out "$run/labels-val" --config configs/labels.toml
+# The suite's labels keep 20 decision frames after a boundary, not the paper's 80 (chosen on val;
+# configs/labels.robocerebra-mini.toml says why).
+"$bin" labels build --dataset "$run/demos" --dataset "$run/rollouts" --out "$run/labels" \
+    --config configs/labels.robocerebra-mini.toml
+"$bin" labels build --dataset "$run/demos-val" --dataset "$run/rollouts-val" --out "$run/labels-val" \
+    --config configs/labels.robocerebra-mini.toml
 elapsed "pretraining, then training the planner and the selector"
 # The suite records simulator state, so the pretraining also regresses it (an auxiliary
 # target; the policy never reads it): held-out planner exact match 58 % against 43 % without.

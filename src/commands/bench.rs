@@ -348,7 +348,43 @@ fn loader(args: LoaderBench) -> anyhow::Result<()> {
             );
         }
     }
+    // LeRobot's own loader, where scripts/setup-lerobot.sh has made its venv.
+    let lerobot_python = repo_file(".venv-lerobot/bin/python");
+    if args.reference.no_reference || !lerobot_python.is_file() {
+        println!("LeRobot reference: not run (bash scripts/setup-lerobot.sh makes .venv-lerobot)");
+        return Ok(());
+    }
+    let lerobot_args = ReferenceArgs { no_reference: false, python: Some(lerobot_python) };
+    let threads = rayon::current_num_threads();
+    let mut script_args = script_args;
+    script_args.extend([format!("--workers={threads}"), format!("--batch={}", args.batch.max(1))]);
+    if let Some(reference) = run_reference::<LerobotLoaderReference>(
+        &lerobot_args,
+        "scripts/bench_loader_lerobot.py",
+        &script_args,
+        "scripts/setup-lerobot.sh",
+    ) {
+        let rate = reference.samples as f64 / reference.seconds;
+        println!(
+            "LeRobot {} (LeRobotDataset, {} video backend, DataLoader with {threads} workers): {rate:.0} samples/s",
+            reference.lerobot, reference.backend
+        );
+        println!("ratio sparkvla / LeRobot: {:.1}x", (draws.len() as f64 / seconds) / rate);
+        let tolerance = 1e-3 * checksum.abs().max(1.0);
+        if (reference.checksum - checksum).abs() > tolerance {
+            println!("warning: checksums differ (sparkvla {checksum:.4}, LeRobot {:.4})", reference.checksum);
+        }
+    }
     Ok(())
+}
+
+#[derive(Debug, Deserialize)]
+struct LerobotLoaderReference {
+    samples: u64,
+    seconds: f64,
+    checksum: f64,
+    lerobot: String,
+    backend: String,
 }
 
 fn absolute(path: &Path) -> PathBuf {

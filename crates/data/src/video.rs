@@ -404,13 +404,19 @@ impl VideoEncoder {
         // No frame reordering, as LeRobot's own files have (I and P frames only): a seek to
         // the keyframe before a timestamp then always lands at or before it.
         encoder.set_max_b_frames(0);
+        // A closed GOP with key-frame refresh: SVT-AV1 (1.4, through FFmpeg 5.1) otherwise
+        // starts each GOP with an intra-only frame rather than a keyframe, and the file has
+        // a single seek point.
+        let mut flags = ffmpeg::codec::Flags::CLOSED_GOP;
         if global_header {
-            encoder.set_flags(ffmpeg::codec::Flags::GLOBAL_HEADER);
+            flags |= ffmpeg::codec::Flags::GLOBAL_HEADER;
         }
+        encoder.set_flags(flags);
         let mut options = ffmpeg::Dictionary::new();
         options.set("crf", CRF);
         if codec == VideoCodec::Av1 {
             options.set("preset", "12");
+            options.set("svtav1-params", "irefresh-type=2");
         }
         let encoder = encoder.open_with(options)?;
         stream.set_parameters(&encoder);

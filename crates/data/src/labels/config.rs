@@ -142,6 +142,13 @@ mod tests {
     }
 
     #[test]
+    fn the_suite_config_differs_from_the_paper_only_after_the_boundary() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/labels.robocerebra-mini.toml");
+        let suite = LabelConfig::from_file(&path).unwrap();
+        assert_eq!(suite, LabelConfig { post_boundary_frames: 20, ..LabelConfig::default() });
+    }
+
+    #[test]
     fn frame_counts_that_would_overflow_are_rejected() {
         let config = LabelConfig { post_boundary_frames: i64::MAX, ..LabelConfig::default() };
         assert!(config.validate().unwrap_err().to_string().contains("post_boundary_frames"));
