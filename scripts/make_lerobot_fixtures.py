@@ -13,7 +13,9 @@ a frame decoded from the wrong timestamp is far from the right one):
 - `h264-yuv444p`: `h264` re-encoded by LeRobot's `encode_video_frames` with
   `pix_fmt="yuv444p"`;
 - `h264-v2.1`: the same data in LeRobot's v2.1 layout (which 0.4.4 no longer writes: its
-  files are laid out here by hand), one mp4 per episode encoded by `encode_video_frames`.
+  files are laid out here by hand), one mp4 per episode encoded by `encode_video_frames`,
+  and per-episode statistics in `episodes_stats.jsonl` from LeRobot's `compute_episode_stats`
+  instead of a `stats.json`, as v2.1 keeps them.
 
 Beside each video fixture, `expected/frame-EEE-TTT.png` holds what LeRobot's `pyav` video
 backend returns for frame T of episode E (the RGB uint8 it decodes, before its float
@@ -31,6 +33,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 from PIL import Image
 
+from lerobot.datasets.compute_stats import compute_episode_stats
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.datasets.video_utils import decode_video_frames, encode_video_frames
 
@@ -137,6 +140,8 @@ def write_v21(source: Path, root: Path) -> None:
         "".join(json.dumps({"task_index": int(i), "task": t}) + "\n" for t, i in zip(tasks.index, tasks["task_index"]))
     )
     episodes = []
+    episode_stats = []
+    numeric = {k: info["features"][k] for k in ("observation.state", "action")}
     for episode in range(EPISODES):
         rows = data.filter(pc.equal(data["episode_index"], episode))
         out = root / f"data/chunk-000/episode_{episode:06d}.parquet"
@@ -144,6 +149,11 @@ def write_v21(source: Path, root: Path) -> None:
         pq.write_table(rows, out)
         task = tasks.index[int(rows["task_index"][0].as_py())]
         episodes.append({"episode_index": episode, "tasks": [task], "length": rows.num_rows})
+        values = {k: np.asarray(rows[k].to_pylist(), dtype=np.float32) for k in numeric}
+        stats = compute_episode_stats(values, numeric)
+        episode_stats.append(
+            {"episode_index": episode, "stats": {k: {s: np.asarray(v).tolist() for s, v in st.items()} for k, st in stats.items()}}
+        )
         frames_dir = root / "tmp-frames"
         frames_dir.mkdir()
         for t in range(FRAMES):
@@ -152,7 +162,7 @@ def write_v21(source: Path, root: Path) -> None:
         encode_video_frames(frames_dir, video, FPS, vcodec="h264", overwrite=True)
         shutil.rmtree(frames_dir)
     (root / "meta/episodes.jsonl").write_text("".join(json.dumps(e) + "\n" for e in episodes))
-    shutil.copy(source / "meta/stats.json", root / "meta/stats.json")
+    (root / "meta/episodes_stats.jsonl").write_text("".join(json.dumps(e) + "\n" for e in episode_stats))
     out = root / "expected"
     out.mkdir()
     for episode, t in CHECKED:

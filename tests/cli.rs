@@ -203,6 +203,12 @@ fn import_mcap_then_labels() {
     ok(&["import", "mcap", "--input", &recordings, "--map", &map_arg, "--out", &video, "--video", "av1"]);
     let info = ok(&["dataset", "info", "--dataset", &video]);
     assert!(info.contains("camera observation.images.cam0: video, av1 yuv420p"), "{info}");
+    // Labels read no pixels: without the videos they build, and say training will need them.
+    std::fs::remove_dir_all(Path::new(&video).join("videos")).unwrap();
+    let video_labels = dir.path().join("video-labels").display().to_string();
+    let built = sparkvla(&["labels", "build", "--dataset", &video, "--out", &video_labels]);
+    let warned = String::from_utf8(built.stderr).unwrap();
+    assert!(built.status.success() && warned.contains("2 video files absent"), "{warned}");
     let mut vp9 = import.to_vec();
     vp9.extend(["--video", "vp9"]);
     let refused = sparkvla(&vp9);

@@ -70,6 +70,9 @@ fn build(args: BuildArgs) -> anyhow::Result<()> {
         bail!("{}: labels already exist (use --force to replace them)", args.out.display());
     }
     let datasets = args.datasets.iter().map(Dataset::open).collect::<Result<Vec<_>, _>>()?;
+    for dataset in &datasets {
+        warn_of_absent_videos(dataset);
+    }
     let records: u64 = datasets.iter().map(|d| d.episodes().len() as u64).sum();
     let bar = progress::bar(records, "checking", "records");
     let tick = || bar.inc(1);
@@ -184,4 +187,25 @@ fn show(args: ShowArgs) -> anyhow::Result<()> {
 fn print_row(label: &str, cells: &[String]) {
     let line: Vec<String> = cells.iter().map(|c| format!("{c:>4}")).collect();
     println!("{label:<11}{}", line.join(""));
+}
+
+/// Labels read no pixels, so absent video files do not stop them; the trainer will need them.
+fn warn_of_absent_videos(dataset: &Dataset) {
+    let mut absent: Vec<PathBuf> = dataset
+        .episodes()
+        .iter()
+        .flat_map(|e| dataset.cameras().iter().filter_map(|c| dataset.video_file(e.index, c).ok()))
+        .filter(|path| !path.is_file())
+        .map(std::path::Path::to_path_buf)
+        .collect();
+    absent.sort();
+    absent.dedup();
+    if let Some(first) = absent.first() {
+        eprintln!(
+            "warning: {}: {} video files absent (first: {}); the labels need no pixels, but training will read them",
+            dataset.root().display(),
+            absent.len(),
+            first.display()
+        );
+    }
 }

@@ -30,6 +30,8 @@ pub const TASKS_PARQUET_PATH: &str = "meta/tasks.parquet";
 pub const TASKS_JSONL_PATH: &str = "meta/tasks.jsonl";
 /// `meta/episodes.jsonl` (v2.1).
 pub const EPISODES_JSONL_PATH: &str = "meta/episodes.jsonl";
+/// LeRobot v2.1's per-episode statistics, one JSON object per line.
+pub const EPISODES_STATS_JSONL_PATH: &str = "meta/episodes_stats.jsonl";
 /// Folder of the v3.0 episodes metadata files.
 pub const EPISODES_DIR: &str = "meta/episodes";
 /// The project's subtask-annotation sidecar.

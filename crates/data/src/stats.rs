@@ -155,6 +155,116 @@ impl FeatureStats {
     }
 }
 
+impl FeatureStats {
+    /// The statistics of the union of parts, as LeRobot's `aggregate_stats` combines
+    /// per-episode ones: extreme min and max, the count-weighted mean, the pooled variance
+    /// (each part's variance plus its mean's squared distance to the total mean, weighted
+    /// by count) and, where every part has them, the count-weighted mean of each quantile
+    /// (LeRobot's approximation: quantiles do not combine exactly); otherwise no quantiles.
+    /// `None` when the parts have different widths or a part has no count.
+    pub fn aggregate(parts: &[&FeatureStats]) -> Option<FeatureStats> {
+        let first = parts.first()?;
+        let dim = first.mean.len();
+        let consistent = parts.iter().all(|p| {
+            [p.min.len(), p.max.len(), p.mean.len(), p.std.len()].iter().all(|&n| n == dim)
+                && p.count.len() == 1
+        });
+        if !consistent {
+            return None;
+        }
+        let counts: Vec<f64> = parts.iter().map(|p| p.count[0] as f64).collect();
+        let total: f64 = counts.iter().sum();
+        if total <= 0.0 {
+            return None;
+        }
+        let mut out = FeatureStats {
+            min: vec![f64::INFINITY; dim],
+            max: vec![f64::NEG_INFINITY; dim],
+            mean: vec![0.0; dim],
+            std: vec![0.0; dim],
+            count: vec![total as u64],
+            q01: Vec::new(),
+            q10: Vec::new(),
+            q50: Vec::new(),
+            q90: Vec::new(),
+            q99: Vec::new(),
+        };
+        for d in 0..dim {
+            let mean = parts.iter().zip(&counts).map(|(p, n)| p.mean[d] * n).sum::<f64>() / total;
+            let variance = parts
+                .iter()
+                .zip(&counts)
+                .map(|(p, n)| (p.std[d].powi(2) + (p.mean[d] - mean).powi(2)) * n)
+                .sum::<f64>()
+                / total;
+            out.mean[d] = mean;
+            out.std[d] = variance.sqrt();
+            out.min[d] = parts.iter().map(|p| p.min[d]).fold(f64::INFINITY, f64::min);
+            out.max[d] = parts.iter().map(|p| p.max[d]).fold(f64::NEG_INFINITY, f64::max);
+        }
+        let weighted = |quantile: fn(&FeatureStats) -> &Vec<f64>| -> Vec<f64> {
+            if parts.iter().any(|p| quantile(p).len() != dim) {
+                return Vec::new();
+            }
+            (0..dim)
+                .map(|d| parts.iter().zip(&counts).map(|(p, n)| quantile(p)[d] * n).sum::<f64>() / total)
+                .collect()
+        };
+        out.q01 = weighted(|s| &s.q01);
+        out.q10 = weighted(|s| &s.q10);
+        out.q50 = weighted(|s| &s.q50);
+        out.q90 = weighted(|s| &s.q90);
+        out.q99 = weighted(|s| &s.q99);
+        Some(out)
+    }
+}
+
+/// One line of LeRobot v2.1's `meta/episodes_stats.jsonl`.
+#[derive(Deserialize)]
+struct EpisodeStatsLine {
+    episode_index: i64,
+    stats: BTreeMap<String, FeatureStats>,
+}
+
+impl Stats {
+    /// LeRobot v2.1's per-episode statistics (`meta/episodes_stats.jsonl`) combined into the
+    /// dataset's, feature by feature ([`FeatureStats::aggregate`]); a feature some episode
+    /// lacks, or whose widths differ, is an error naming it.
+    pub fn read_episodes_jsonl(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| DataError::io(path, e))?;
+        let mut lines = Vec::new();
+        for line in text.lines().filter(|l| !l.trim().is_empty()) {
+            let parsed: EpisodeStatsLine = serde_json::from_str(line)
+                .map_err(|source| DataError::Json { path: path.to_path_buf(), source })?;
+            lines.push(parsed);
+        }
+        let Some(first) = lines.first() else {
+            return Err(DataError::invalid(Origin::file(path), "no episodes"));
+        };
+        let mut out = BTreeMap::new();
+        for feature in first.stats.keys() {
+            let mut parts = Vec::with_capacity(lines.len());
+            for line in &lines {
+                let part = line.stats.get(feature).ok_or_else(|| {
+                    DataError::invalid(
+                        Origin::file(path).episode(crate::EpisodeIndex(line.episode_index)).field(feature),
+                        "no statistics for this feature, which the first line has",
+                    )
+                })?;
+                parts.push(part);
+            }
+            let combined = FeatureStats::aggregate(&parts).ok_or_else(|| {
+                DataError::invalid(
+                    Origin::file(path).field(feature),
+                    "the episodes' statistics differ in width or have no count",
+                )
+            })?;
+            out.insert(feature.clone(), combined);
+        }
+        Ok(Self(out))
+    }
+}
+
 /// Linear-interpolation quantile of sorted values (numpy's default method).
 fn quantile_sorted(sorted: &[f64], q: f64) -> f64 {
     match sorted.len() {
@@ -332,6 +442,24 @@ impl QuantileNormalizer {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn aggregates_pool_the_variance_and_refuse_mismatched_widths() {
+        let a = FeatureStats::compute(&[0.0, 2.0], 1);
+        let b = FeatureStats::compute(&[4.0, 6.0, 8.0], 1);
+        let all = FeatureStats::compute(&[0.0, 2.0, 4.0, 6.0, 8.0], 1);
+        let combined = FeatureStats::aggregate(&[&a, &b]).unwrap();
+        assert_eq!(
+            (combined.count.clone(), combined.min.clone(), combined.max.clone()),
+            (vec![5], vec![0.0], vec![8.0])
+        );
+        assert!(
+            (combined.mean[0] - all.mean[0]).abs() < 1e-12 && (combined.std[0] - all.std[0]).abs() < 1e-12
+        );
+        let wide = FeatureStats::compute(&[1.0, 2.0], 2);
+        assert!(FeatureStats::aggregate(&[&a, &wide]).is_none());
+        assert!(FeatureStats::aggregate(&[]).is_none());
+    }
 
     /// `meta/stats.json` as the `lerobot` package writes it: camera entries per channel as
     /// `[3][1][1]`, `count` a one-element list, and (before 0.4) no quantiles.

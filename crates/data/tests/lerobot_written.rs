@@ -10,7 +10,6 @@ use std::path::{Path, PathBuf};
 const CAMERA: &str = "observation.images.front";
 const WIDTH: u32 = 64;
 const HEIGHT: u32 = 48;
-const FRAMES: usize = 15;
 
 fn fixture(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/lerobot").join(name)
@@ -168,6 +167,32 @@ fn v21_per_episode_video_decodes_as_lerobot_does() {
 }
 
 #[test]
+fn v21_statistics_combine_the_episodes_as_lerobot_does() {
+    // The fixture has episodes_stats.jsonl (LeRobot's compute_episode_stats) and no stats.json.
+    let dataset = Dataset::open(fixture("h264-v2.1")).unwrap();
+    let here = Path::new("stats");
+    let combined = dataset.stats().expect("combined from episodes_stats.jsonl");
+    let state = combined.feature("observation.state", here).unwrap();
+    let exact = dataset.compute_stats().unwrap();
+    let exact = exact.feature("observation.state", here).unwrap();
+    // state = [t, episode] for t in 0..15 of episodes 0 and 1.
+    assert_eq!(state.count, vec![30]);
+    assert_eq!((state.min.as_slice(), state.max.as_slice()), ([0.0, 0.0].as_slice(), [14.0, 1.0].as_slice()));
+    for d in 0..2 {
+        assert!((state.mean[d] - exact.mean[d]).abs() < 1e-9, "mean {d}");
+        assert!(
+            (state.std[d] - exact.std[d]).abs() < 1e-6,
+            "pooled std {d}: {} vs {}",
+            state.std[d],
+            exact.std[d]
+        );
+    }
+    // Quantiles average over episodes, weighted by count, as LeRobot combines them.
+    assert_eq!(state.q99.len(), 2);
+    assert!((state.q50[0] - 7.0).abs() < 0.01);
+}
+
+#[test]
 fn frames_come_back_in_the_order_asked_across_episodes_of_one_file() {
     let dataset = Dataset::open(fixture("av1")).unwrap();
     // Episode 1 starts 1.5 s into the file both episodes share; ask out of order, with a
@@ -218,6 +243,22 @@ fn annotate(root: &Path) {
         segment(1, 1, "move further", 6, 14),
     ];
     write_segments(&root.join("meta/segments.parquet"), &segments).unwrap();
+}
+
+#[test]
+fn a_video_of_another_size_than_info_json_declares_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    copy_dir(&fixture("hevc"), dir.path());
+    let info_path = dir.path().join("meta/info.json");
+    let mut info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&info_path).unwrap()).unwrap();
+    info["features"][CAMERA]["shape"] = serde_json::json!([96, 64, 3]);
+    std::fs::write(&info_path, info.to_string()).unwrap();
+    let dataset = Dataset::open(dir.path()).unwrap();
+    let error = dataset.read_camera_images(EpisodeIndex(0), &[5]).unwrap_err().to_string();
+    for part in ["file-000.mp4", "episode 0", CAMERA, "frame 5 is 64×48, info.json declares 64×96"] {
+        assert!(error.contains(part), "{part:?} missing from: {error}");
+    }
 }
 
 fn copy_dir(from: &Path, to: &Path) {

@@ -174,7 +174,15 @@ impl Dataset {
         };
         let position = episodes.iter().enumerate().map(|(i, e)| (e.index, i)).collect();
         let stats_path = root.join(keys::STATS_PATH);
-        let stats = stats_path.exists().then(|| Stats::read(&stats_path)).transpose()?;
+        let episodes_stats = root.join(keys::EPISODES_STATS_JSONL_PATH);
+        // v2.1 keeps per-episode statistics only; LeRobot combines them when it loads.
+        let stats = if stats_path.exists() {
+            Some(Stats::read(&stats_path)?)
+        } else if info.codebase_version == CodebaseVersion::V2_1 && episodes_stats.is_file() {
+            Some(Stats::read_episodes_jsonl(&episodes_stats)?)
+        } else {
+            None
+        };
         let cameras = info.camera_keys();
         let mut dataset = Self {
             segments: vec![Vec::new(); episodes.len()],
@@ -678,10 +686,24 @@ impl Dataset {
             };
             DataError::invalid(Origin::file(&span.path).episode(episode).field(camera), format!("{frame}{e}"))
         })?;
-        Ok(decoded
+        // info.json's [height, width, channels] is what LeRobot and the model expect.
+        let shape = &self.info.features[camera].shape;
+        decoded
             .into_iter()
-            .map(|f| CameraImage { camera: camera.to_string(), height: f.height, width: f.width, rgb: f.rgb })
-            .collect())
+            .zip(frames)
+            .map(|(f, &t)| {
+                if shape.len() >= 2 && (shape[0], shape[1]) != (f.height as usize, f.width as usize) {
+                    return Err(DataError::invalid(
+                        Origin::file(&span.path).episode(episode).field(camera),
+                        format!(
+                            "frame {t} is {}×{}, info.json declares {}×{} (width × height)",
+                            f.width, f.height, shape[1], shape[0]
+                        ),
+                    ));
+                }
+                Ok(CameraImage { camera: camera.to_string(), height: f.height, width: f.width, rgb: f.rgb })
+            })
+            .collect()
     }
 
     fn check_frames(&self, entry: &EpisodeEntry, frames: &[usize]) -> Result<()> {
