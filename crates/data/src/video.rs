@@ -151,10 +151,7 @@ impl VideoReader {
         let mut eof = false;
         let stream = self.stream;
         let mut packets = self.input.packets();
-        while !done {
-            if eof {
-                break;
-            }
+        while !done && !eof {
             match packets.next() {
                 Some((s, packet)) if s.index() == stream => self.decoder.send_packet(&packet)?,
                 Some(_) => continue,
@@ -211,15 +208,7 @@ fn nearest_text(seen: &[f64], requested: f64) -> String {
 
 fn to_rgb(frame: &ffmpeg::frame::Video) -> Result<RgbFrame, VideoError> {
     let (width, height) = (frame.width(), frame.height());
-    let mut scaler = ffmpeg::software::scaling::Context::get(
-        frame.format(),
-        width,
-        height,
-        ffmpeg::format::Pixel::RGB24,
-        width,
-        height,
-        ffmpeg::software::scaling::Flags::BILINEAR,
-    )?;
+    let mut scaler = converter(frame.format(), ffmpeg::format::Pixel::RGB24, width, height)?;
     let mut rgb = ffmpeg::frame::Video::empty();
     scaler.run(frame, &mut rgb)?;
     let stride = rgb.stride(0);
@@ -230,6 +219,17 @@ fn to_rgb(frame: &ffmpeg::frame::Video) -> Result<RgbFrame, VideoError> {
         out.extend_from_slice(&data[y * stride..y * stride + row]);
     }
     Ok(RgbFrame { width, height, rgb: out })
+}
+
+/// A pixel-format conversion at one size, with PyAV's default (bilinear) interpolation.
+fn converter(
+    from: ffmpeg::format::Pixel,
+    to: ffmpeg::format::Pixel,
+    width: u32,
+    height: u32,
+) -> Result<ffmpeg::software::scaling::Context, VideoError> {
+    let bilinear = ffmpeg::software::scaling::Flags::BILINEAR;
+    Ok(ffmpeg::software::scaling::Context::get(from, width, height, to, width, height, bilinear)?)
 }
 
 /// LeRobot's names for the codecs FFmpeg's decoders report (`libdav1d` decodes `av1`).
@@ -422,15 +422,7 @@ impl VideoEncoder {
         stream.set_parameters(&encoder);
         stream.set_time_base(time_base);
         output.write_header()?;
-        let scaler = ffmpeg::software::scaling::Context::get(
-            ffmpeg::format::Pixel::RGB24,
-            width,
-            height,
-            ffmpeg::format::Pixel::YUV420P,
-            width,
-            height,
-            ffmpeg::software::scaling::Flags::BILINEAR,
-        )?;
+        let scaler = converter(ffmpeg::format::Pixel::RGB24, ffmpeg::format::Pixel::YUV420P, width, height)?;
         Ok(Self {
             output,
             encoder,

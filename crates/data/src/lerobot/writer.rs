@@ -404,11 +404,9 @@ impl DatasetWriter {
                     .map_err(|e| DataError::invalid(Origin::file(&path).field(&camera.key), e.to_string()))?;
                 self.videos[c] = Some(OpenVideo { encoder, chunk, file });
             }
+            let (chunk, file) = self.videos[c].as_ref().map(|o| (o.chunk, o.file)).expect("opened above");
+            let path = self.video_path(&camera.key, chunk, file);
             let open = self.videos[c].as_mut().expect("opened above");
-            let path = self.staging.join(expand_path_template(
-                &VIDEO_PATH.replace("{video_key}", &camera.key),
-                &[("chunk_index", open.chunk), ("file_index", open.file)],
-            ));
             let at = || Origin::file(&path).episode(index).field(&camera.key);
             let from_timestamp = open.encoder.frames() as f64 / f64::from(fps);
             for (t, png) in episode.images[c].iter().enumerate() {
