@@ -141,7 +141,7 @@ impl VideoReader {
         // avformat_seek_file with the default stream takes AV_TIME_BASE (microsecond) units
         // and lands on the keyframe at or before the target.
         let target = ((first - tolerance_s).max(0.0) * f64::from(ffmpeg::ffi::AV_TIME_BASE)).floor() as i64;
-        self.input.seek(target, ..target + 1)?;
+        self.input.seek(target, ..target.saturating_add(1))?;
         self.decoder.flush();
         let mut decoded: Vec<(f64, ffmpeg::frame::Video)> = Vec::new();
         // Every timestamp decoded, kept frames or not, for the error message.
@@ -262,6 +262,9 @@ impl VideoPool {
     ) -> Result<Vec<RgbFrame>, VideoError> {
         if timestamps.is_empty() {
             return Ok(Vec::new());
+        }
+        if let Some(&requested) = timestamps.iter().find(|t| !t.is_finite()) {
+            return Err(VideoError::Missing { requested, tolerance_s, nearest: "none: not a time".into() });
         }
         let mut reader = match self.take(path) {
             Some(reader) => reader,

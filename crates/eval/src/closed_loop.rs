@@ -8,7 +8,7 @@
 //! the last subtask's STOP or at the step bound.
 
 use crate::condition::{Condition, RANDOMIZATION_DELAY, Randomizer};
-use crate::config::{SuiteConfig, Unconfirmed};
+use crate::config::{StopConfig, SuiteConfig, Unconfirmed};
 use crate::error::{EvalError, Result};
 use crate::executor::{Executor, ExecutorNoise, ScriptedExecutor, hold};
 use crate::policy::TrainedModels;
@@ -18,6 +18,7 @@ use crate::sim::{ACTION_DIM, Observation, Sim};
 use crate::skill;
 use crate::task::{Progress, Split, Task};
 use burn::tensor::Tensor;
+use sparkvla_model::selector::{Decision, logit};
 use sparkvla_train::config::SelectorObjective;
 use std::time::Instant;
 
@@ -120,6 +121,7 @@ impl Policy {
 }
 
 /// What the policy chose at one decision.
+#[derive(Debug, PartialEq)]
 enum Choice {
     Stop,
     Prefix(usize),
@@ -188,15 +190,13 @@ pub fn run_episode(
             let (choice, softmax) = match (&policy.baseline, &policy.models, &anchor) {
                 (Baseline::Selector, Some(models), Some(anchor)) => {
                     let scores = timed_scores(models, &observation, &command, anchor, &chunk, &mut result)?;
-                    let choice = match config.stop.rule.decide(&scores, &vec![true; scores.len()]) {
-                        sparkvla_model::selector::Decision::Stop => Choice::Stop,
-                        sparkvla_model::selector::Decision::Prefix(n) => Choice::Prefix(n),
-                    };
+                    let choice = selector_choice(&scores, &config.stop, config.max_prefix);
                     (choice, keep_softmax.then(|| softmax(&scores)))
                 }
                 (Baseline::FixedStopHead(n), Some(models), Some(anchor)) => {
                     let scores = timed_scores(models, &observation, &command, anchor, &chunk, &mut result)?;
-                    (if scores[0] > 0.0 { Choice::Stop } else { Choice::Prefix((*n).min(chunk.len())) }, None)
+                    let stop = scores[0] >= logit(config.stop.threshold);
+                    (if stop { Choice::Stop } else { Choice::Prefix((*n).min(chunk.len())) }, None)
                 }
                 (Baseline::Selector | Baseline::FixedStopHead(_), _, _) => {
                     return Err(EvalError::Invalid(format!(
@@ -269,6 +269,20 @@ pub fn run_episode(
     result.reached = progress.reached;
     result.success = progress.success(&task.subtasks, &world);
     Ok(result)
+}
+
+/// The unified selector's choice from its scores `s_0..s_H`: STOP as `stop` decides over
+/// every prefix, otherwise the best prefix no longer than `max_prefix`.
+fn selector_choice(scores: &[f32], stop: &StopConfig, max_prefix: usize) -> Choice {
+    match stop.rule.decide_at(scores, &vec![true; scores.len()], stop.threshold) {
+        Decision::Stop => Choice::Stop,
+        Decision::Prefix(n) if n <= max_prefix => Choice::Prefix(n),
+        Decision::Prefix(_) => {
+            let allowed = &scores[1..=max_prefix.min(scores.len() - 1)];
+            let best = allowed.iter().enumerate().fold(0, |b, (i, s)| if *s > allowed[b] { i } else { b });
+            Choice::Prefix(best + 1)
+        }
+    }
 }
 
 /// A learned policy's scores for one decision, timed into `result` (only learned decisions
@@ -348,6 +362,24 @@ pub fn episode_keys(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::SuiteConfig;
+
+    #[test]
+    fn max_prefix_limits_the_prefix_and_not_the_stop() {
+        let stop = SuiteConfig::default().stop;
+        // STOP's probability σ(0 − logsumexp(−1, 3, 2, −5)) ≈ 0.04: a prefix, the best is 2.
+        let scores = [0.0, -1.0, 3.0, 2.0, -5.0];
+        assert_eq!(selector_choice(&scores, &stop, 4), Choice::Prefix(2));
+        assert_eq!(selector_choice(&scores, &stop, 1), Choice::Prefix(1));
+        // Prefix 3 is the best; with at most 2, prefix 2.
+        let scores = [0.0, -1.0, 1.0, 3.0, -5.0];
+        assert_eq!(selector_choice(&scores, &stop, 2), Choice::Prefix(2));
+        // The limit never turns STOP into a prefix, nor a prefix into STOP.
+        let scores = [9.0, -1.0, 1.0, 3.0, -5.0];
+        assert_eq!(selector_choice(&scores, &stop, 1), Choice::Stop);
+        let scores = [0.0, -9.0, -9.0, 3.0, -5.0];
+        assert_eq!(selector_choice(&scores, &stop, 2), Choice::Prefix(1));
+    }
 
     #[test]
     fn baselines_parse_back_from_their_names() {

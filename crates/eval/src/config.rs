@@ -15,6 +15,10 @@ pub struct SuiteConfig {
     pub steps_per_subtask: usize,
     /// Frames recorded after a demonstration's last subtask, as recordings have.
     pub settle_frames: usize,
+    /// The longest prefix the unified selector runs: its best candidate among
+    /// `1..=max_prefix`, while STOP is still weighed against every prefix, as trained. At
+    /// the horizon or above, no limit.
+    pub max_prefix: usize,
     /// The scripted executor's noise in closed-loop evaluation and rollouts.
     pub executor: ExecutorNoise,
     /// The STOP confirmation of the learned policies.
@@ -39,6 +43,9 @@ pub struct StopConfig {
     pub while_unconfirmed: Unconfirmed,
     /// How the unified selector's scores become STOP or a prefix.
     pub rule: DecisionRule,
+    /// The STOP probability in `(0, 1)` at which the stop-probability rule and the stop-head
+    /// baseline (`σ(s_0)`) stop; the argmax has none and needs 0.5 here.
+    pub threshold: f32,
 }
 
 /// What runs while a STOP waits for its confirmation.
@@ -71,12 +78,14 @@ impl Default for SuiteConfig {
         Self {
             steps_per_subtask: 150,
             settle_frames: 5,
+            max_prefix: 30,
             executor: ExecutorNoise { perception: 0.003, bias: 0.06, walk: 0.02 },
             stop: StopConfig {
                 confirmations: 2,
                 unconfirmed_actions: 4,
-                while_unconfirmed: Unconfirmed::Execute,
+                while_unconfirmed: Unconfirmed::Hold,
                 rule: DecisionRule::StopProbability,
+                threshold: 0.5,
             },
             rollout: RolloutConfig {
                 prefixes: vec![10, 25, 50],
@@ -104,11 +113,23 @@ impl SuiteConfig {
             ("steps_per_subtask", self.steps_per_subtask),
             ("stop.confirmations", self.stop.confirmations),
             ("stop.unconfirmed_actions", self.stop.unconfirmed_actions),
+            ("max_prefix", self.max_prefix),
         ];
         for (key, value) in positive {
             if value == 0 {
                 return Err(format!("`{key}` must be at least 1"));
             }
+        }
+        let threshold = self.stop.threshold;
+        if !(threshold > 0.0 && threshold < 1.0) {
+            return Err(format!(
+                "`stop.threshold` is a probability strictly between 0 and 1, not {threshold}"
+            ));
+        }
+        if self.stop.rule == DecisionRule::Argmax && threshold != 0.5 {
+            return Err(format!(
+                "`stop.threshold` = {threshold} needs `stop.rule = \"stop-probability\"`: the argmax has no threshold"
+            ));
         }
         let noise = self.executor;
         for (key, value) in [
@@ -153,5 +174,15 @@ mod tests {
         let mut config = SuiteConfig::default();
         config.rollout.stop_when_done = 1.5;
         assert!(config.validate().unwrap_err().contains("rollout.stop_when_done"));
+        let mut config = SuiteConfig::default();
+        config.stop.threshold = 1.0;
+        assert!(config.validate().unwrap_err().contains("stop.threshold"));
+        config.stop.threshold = 0.3;
+        config.validate().unwrap();
+        config.stop.rule = DecisionRule::Argmax;
+        assert!(config.validate().unwrap_err().contains("stop.rule"));
+        let mut config = SuiteConfig::default();
+        config.max_prefix = 0;
+        assert!(config.validate().unwrap_err().contains("max_prefix"));
     }
 }

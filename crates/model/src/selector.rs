@@ -265,7 +265,8 @@ pub enum DecisionRule {
     #[default]
     Argmax,
     /// STOP when the probability the stop loss trains, `σ(s_0 − logsumexp(valid s_1..H))`,
-    /// exceeds 1/2 (STOP against all prefixes together); otherwise the best prefix.
+    /// reaches a threshold (1/2 in [`Self::decide`]: STOP against all prefixes together);
+    /// otherwise the best prefix.
     StopProbability,
 }
 
@@ -277,6 +278,15 @@ impl DecisionRule {
     /// # Panics
     /// If `scores` and `valid` differ in length, or `valid[0]` (STOP) is false.
     pub fn decide(self, scores: &[f32], valid: &[bool]) -> Decision {
+        self.decide_at(scores, valid, 0.5)
+    }
+
+    /// [`Self::decide`] with the STOP probability `threshold` of [`Self::StopProbability`]
+    /// in `(0, 1)` (the argmax has no threshold and ignores it).
+    ///
+    /// # Panics
+    /// As [`Self::decide`].
+    pub fn decide_at(self, scores: &[f32], valid: &[bool], threshold: f32) -> Decision {
         assert_eq!(scores.len(), valid.len(), "one validity flag per candidate");
         assert!(valid.first().copied().unwrap_or(false), "STOP is always a valid candidate");
         let mut best: Option<usize> = None;
@@ -298,11 +308,16 @@ impl DecisionRule {
                     .map(|(s, _)| (s - max).exp())
                     .sum();
                 // Prefixes all at −∞ hold no mass: STOP, as the argmax's tie rule has it.
-                max == f32::NEG_INFINITY || scores[0] - max >= mass.ln()
+                max == f32::NEG_INFINITY || scores[0] - max - mass.ln() >= logit(threshold)
             }
         };
         if stop { Decision::Stop } else { Decision::Prefix(best) }
     }
+}
+
+/// `ln(p / (1 − p))`: the logit at which a sigmoid reaches `p`.
+pub fn logit(p: f32) -> f32 {
+    (p / (1.0 - p)).ln()
 }
 
 /// The paper's decision: [`DecisionRule::Argmax`].
@@ -366,5 +381,16 @@ mod tests {
         assert_eq!(DecisionRule::StopProbability.decide(&scores, &[true; 4]), Decision::Prefix(1));
         assert_eq!(DecisionRule::StopProbability.decide(&[0.0, 9.0], &[true, false]), Decision::Stop);
         assert_eq!(DecisionRule::StopProbability.decide(&[-9.0, 0.0, 2.0], &[true; 3]), Decision::Prefix(2));
+    }
+
+    #[test]
+    fn a_stop_threshold_moves_the_stop_probability_rule_only() {
+        // σ(0 − ln 2) = 1/3: below 1/2, above 1/4.
+        let scores = [0.0, 0.0, 0.0];
+        assert_eq!(DecisionRule::StopProbability.decide(&scores, &[true; 3]), Decision::Prefix(1));
+        assert_eq!(DecisionRule::StopProbability.decide_at(&scores, &[true; 3], 0.25), Decision::Stop);
+        assert_eq!(DecisionRule::StopProbability.decide_at(&scores, &[true; 3], 0.4), Decision::Prefix(1));
+        assert_eq!(DecisionRule::Argmax.decide_at(&scores, &[true; 3], 0.9), Decision::Stop);
+        assert!((logit(0.5)).abs() < 1e-7);
     }
 }
