@@ -83,6 +83,11 @@ pub struct LoaderConfig {
     pub decode_images: bool,
     /// Episodes of numeric data kept in memory. Default 256.
     pub episode_cache: usize,
+    /// Onset frames whose decoded camera images are kept: every decision sample of a
+    /// segment shows its onset, so the segment's later samples decode only frame `t`.
+    /// 0 keeps none. Default 1,024 (every camera of an onset counts once: at 224² with two
+    /// cameras, 300 KB each).
+    pub onset_cache: usize,
     /// Where chunks come from. Default recorded.
     pub chunk: ChunkSource,
     /// Resize camera frames to this side (bilinear) where they differ; `None` keeps them
@@ -97,6 +102,7 @@ impl Default for LoaderConfig {
             shared_stats: None,
             decode_images: true,
             episode_cache: 256,
+            onset_cache: 1024,
             chunk: ChunkSource::Recorded,
             image_size: None,
         }
@@ -118,6 +124,8 @@ pub struct DecisionLoader<'a> {
     /// Per dataset, with [`ChunkSource::Proposal`].
     proposals: Vec<Arc<ProposalTable>>,
     cache: Mutex<HashMap<(DatasetIndex, EpisodeIndex), Arc<EpisodeFrames>>>,
+    /// Camera images at `(dataset, episode, onset frame)`, resized as samples carry them.
+    onsets: Mutex<HashMap<(DatasetIndex, EpisodeIndex, i64), Arc<Vec<CameraImage>>>>,
 }
 
 impl std::fmt::Debug for DecisionLoader<'_> {
@@ -199,7 +207,15 @@ impl<'a> DecisionLoader<'a> {
                 .map(|dataset| proposal_table(dataset, labels.manifest.config.horizon))
                 .collect::<Result<_>>()?,
         };
-        Ok(Self { datasets, labels, config, normalizers, proposals, cache: Mutex::new(HashMap::new()) })
+        Ok(Self {
+            datasets,
+            labels,
+            config,
+            normalizers,
+            proposals,
+            cache: Mutex::new(HashMap::new()),
+            onsets: Mutex::new(HashMap::new()),
+        })
     }
 
     /// The label configuration (horizon, jitter) of the label set.
@@ -226,6 +242,18 @@ impl<'a> DecisionLoader<'a> {
         }
         cache.insert(key, frames.clone());
         Ok(frames)
+    }
+
+    fn keep_onset(&self, key: (DatasetIndex, EpisodeIndex, i64), images: &[CameraImage]) {
+        if self.config.onset_cache == 0 {
+            return;
+        }
+        let mut onsets = self.onsets.lock().unwrap_or_else(|p| p.into_inner());
+        // Dropped whole when full, as the episode cache is.
+        if onsets.len() >= self.config.onset_cache {
+            onsets.clear();
+        }
+        onsets.insert(key, Arc::new(images.to_vec()));
     }
 
     /// Loads one sample.
@@ -310,9 +338,18 @@ impl<'a> DecisionLoader<'a> {
                 Some(side) => image.fit_square(side),
                 None => image,
             };
-            for mut frames in dataset.read_camera_images(sample.episode_index, &[t, onset_frame])? {
-                onset.push(fit(frames.pop().expect("two frames asked")));
-                now.push(fit(frames.pop().expect("two frames asked")));
+            let key = (sample.dataset_index, sample.episode_index, sample.onset_frame);
+            let kept = self.onsets.lock().unwrap_or_else(|p| p.into_inner()).get(&key).cloned();
+            let asked: &[usize] = if kept.is_some() { &[t] } else { &[t, onset_frame] };
+            for mut frames in dataset.read_camera_images(sample.episode_index, asked)? {
+                if kept.is_none() {
+                    onset.push(fit(frames.pop().expect("two frames asked")));
+                }
+                now.push(fit(frames.pop().expect("frame t asked")));
+            }
+            match kept {
+                Some(images) => onset = images.as_ref().clone(),
+                None => self.keep_onset(key, &onset),
             }
             (now, onset)
         } else {

@@ -149,16 +149,18 @@ impl VideoReader {
         let mut frame = ffmpeg::frame::Video::empty();
         let mut done = false;
         let mut eof = false;
-        let stream = self.stream;
-        let mut packets = self.input.packets();
+        let mut packet = ffmpeg::Packet::empty();
         while !done && !eof {
-            match packets.next() {
-                Some((s, packet)) if s.index() == stream => self.decoder.send_packet(&packet)?,
-                Some(_) => continue,
-                None => {
+            // Not `Input::packets`: it retries a failed read forever, and a damaged file fails
+            // the same read again and again.
+            match packet.read(&mut self.input) {
+                Ok(()) if packet.stream() == self.stream => self.decoder.send_packet(&packet)?,
+                Ok(()) => continue,
+                Err(ffmpeg::Error::Eof) => {
                     self.decoder.send_eof()?;
                     eof = true;
                 }
+                Err(e) => return Err(VideoError::Ffmpeg(format!("reading a packet: {e}"))),
             }
             while self.decoder.receive_frame(&mut frame).is_ok() {
                 let Some(pts) = frame.timestamp().or(frame.pts()) else { continue };
@@ -173,7 +175,6 @@ impl VideoReader {
                 }
             }
         }
-        drop(packets);
         timestamps
             .iter()
             .map(|&requested| {

@@ -305,6 +305,18 @@ fn decision_samples_of_a_video_dataset_carry_its_frames_at_the_model_size() {
         let full = frame(&dataset, 1, t).fit_square(32);
         assert_eq!(*image, full, "frame {t}, resized");
     }
+    // Every sample again, its onset now from the loader's cache, against a loader without one.
+    let uncached = DecisionLoader::new(
+        std::slice::from_ref(&dataset),
+        &labels,
+        LoaderConfig { image_size: Some(32), onset_cache: 0, ..LoaderConfig::default() },
+    )
+    .unwrap();
+    let draws: Vec<(SampleId, u64)> = labels.table.sample_id.iter().map(|&id| (SampleId(id), 0)).collect();
+    let (cached, fresh) = (loader.load(&draws).unwrap(), uncached.load(&draws).unwrap());
+    for (a, b) in cached.iter().zip(&fresh) {
+        assert_eq!((&a.images, &a.onset.images), (&b.images, &b.onset.images), "{}", a.sample.sample_id);
+    }
 }
 
 #[test]

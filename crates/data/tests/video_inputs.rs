@@ -46,6 +46,23 @@ fn codec() -> impl Strategy<Value = &'static str> {
     prop_oneof![Just("av1"), Just("h264"), Just("hevc"), Just("h264-yuv444p")]
 }
 
+/// One byte of the H.264 fixture's sample table, damaged so that every packet read fails
+/// (out of memory: the demuxer asks for an absurd sample size) without ever reaching the
+/// end: FFmpeg's packet iterator in `ffmpeg-next` retries such a read forever.
+#[test]
+fn a_read_that_fails_every_time_is_an_error_not_a_hang() {
+    let mut bytes = std::fs::read(fixture_video("h264")).unwrap();
+    bytes[870] ^= 47;
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("damaged.mp4");
+    std::fs::write(&path, bytes).unwrap();
+    let every_frame: Vec<f64> = (0..30).map(|t| f64::from(t) / FPS).collect();
+    match VideoPool::default().frames(&path, &every_frame, TOLERANCE_S) {
+        Ok(_) => panic!("every frame of a file whose packets cannot be read"),
+        Err(error) => assert!(one_line(&error) && error.to_string().contains("reading a packet"), "{error}"),
+    }
+}
+
 proptest! {
     #![proptest_config(ProptestConfig { cases: 48, ..ProptestConfig::default() })]
 
