@@ -5,6 +5,7 @@ use crate::progress;
 use anyhow::{Context, bail};
 use clap::{Args, Subcommand, ValueEnum};
 use serde::Deserialize;
+use sparkvla_data::camera::CameraStorage;
 use sparkvla_data::labels::{DatasetSummary, LabelBuilder, LabelConfig, LabelSet, LabelTable};
 use sparkvla_data::lerobot::CodebaseVersion;
 use sparkvla_data::loader::{DecisionLoader, LoaderConfig};
@@ -328,7 +329,15 @@ fn loader(args: LoaderBench) -> anyhow::Result<()> {
         csv.display().to_string(),
         format!("--horizon={}", config.horizon),
     ];
-    if let Some(reference) = run_reference::<LoaderReference>(
+    // The pyarrow + Pillow reference decodes PNG cameras only; on video, LeRobot's own
+    // loader below is the reference.
+    let video = datasets[0]
+        .cameras()
+        .iter()
+        .any(|camera| matches!(datasets[0].camera_storage(camera), Some(CameraStorage::Video { .. })));
+    if video {
+        println!("pyarrow reference: not run (cameras stored as video; LeRobot's loader is the reference)");
+    } else if let Some(reference) = run_reference::<LoaderReference>(
         &args.reference,
         "scripts/bench_loader_reference.py",
         &script_args,
