@@ -417,7 +417,9 @@ impl PhaseContext<'_> {
                 interrupted: false,
             });
         }
-        // One model, copied to every replica: fresh heads and adapters are drawn once.
+        // One model, copied to every replica: fresh heads and adapters are drawn once. The
+        // CPU backend's generator is process-wide: two runs started at once in one process
+        // draw from it in turn and are not reproducible.
         let first = &self.devices[0];
         first.seed(self.config.train.seed);
         let model = match &start {

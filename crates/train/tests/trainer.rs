@@ -77,11 +77,17 @@ impl Monitor for StopAfter {
     fn phase_finished(&self, _phase: Phase) {}
 }
 
+/// burn seeds its CPU backend's generator process-wide, so two of these tests training at
+/// once would draw each other's initial weights: one run at a time.
+static ONE_RUN_AT_A_TIME: Mutex<()> = Mutex::new(());
+
 fn train(config: &RunConfig, monitor: &StopAfter) -> sparkvla_train::Result<sparkvla_train::RunSummary> {
+    let _alone = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner());
     sparkvla_train::train(config, monitor, &monitor.flag)
 }
 
 fn resume(run_dir: &Path, monitor: &StopAfter) -> sparkvla_train::Result<sparkvla_train::RunSummary> {
+    let _alone = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner());
     sparkvla_train::resume(run_dir, &[], monitor, &monitor.flag)
 }
 
