@@ -125,3 +125,91 @@ fn configuration_mistakes_are_one_line_errors() {
     }
     assert!(!run.join("planner").exists());
 }
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap() {
+        let entry = entry.unwrap();
+        let target = to.join(entry.file_name());
+        if entry.file_type().unwrap().is_dir() {
+            copy_dir(&entry.path(), &target);
+        } else {
+            std::fs::copy(entry.path(), target).unwrap();
+        }
+    }
+}
+
+/// A dataset the `lerobot` package wrote itself (one camera as AV1 video, 64×48 frames,
+/// 2-wide state and action), annotated with subtasks: its labels build, every phase trains
+/// on its decoded frames (resized to the preset's 64²) and the offline report lands.
+#[test]
+fn a_dataset_lerobot_wrote_with_av1_video_labels_trains_and_evaluates() {
+    use sparkvla_data::segments::write_segments;
+    use sparkvla_data::{EpisodeIndex, FrameIndex, RecordKind, Segment, SegmentIndex};
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("lerobot-av1");
+    copy_dir(&Path::new(env!("CARGO_MANIFEST_DIR")).join("crates/data/tests/fixtures/lerobot/av1"), &data);
+    let segment = |episode: i64, index: i64, command: &str, onset: i64, tau: i64| Segment {
+        episode: EpisodeIndex(episode),
+        index: SegmentIndex(index),
+        command: command.into(),
+        onset: FrameIndex(onset),
+        tau: Some(FrameIndex(tau)),
+        success: true,
+        kind: RecordKind::Demo,
+    };
+    let segments = [
+        segment(0, 0, "move right", 0, 7),
+        segment(0, 1, "move further", 7, 13),
+        segment(1, 0, "move right", 0, 6),
+        segment(1, 1, "move further", 6, 13),
+    ];
+    write_segments(&data.join("meta/segments.parquet"), &segments).unwrap();
+    // The episodes are 15 frames long: a horizon of 4.
+    let label_config = dir.path().join("labels.toml");
+    let paper = std::fs::read_to_string("configs/labels.toml").unwrap();
+    std::fs::write(&label_config, paper.replace("horizon = 50", "horizon = 4")).unwrap();
+    let labels = dir.path().join("labels").display().to_string();
+    let data_arg = data.display().to_string();
+    let built = ok(&[
+        "labels",
+        "build",
+        "--dataset",
+        &data_arg,
+        "--out",
+        &labels,
+        "--config",
+        label_config.to_str().unwrap(),
+    ]);
+    assert!(built.contains("from 2 records"), "{built}");
+
+    let run = dir.path().join("run");
+    let mut sets = base_overrides(&labels, &labels, &run);
+    sets.extend([
+        "model.horizon=4".into(),
+        "model.state_dim=2".into(),
+        "model.action_dim=2".into(),
+        "model.environment_dim=0".into(),
+        "model.cameras=1".into(),
+        "train.pretrain.actions=4".into(),
+        "train.selector.steps=2".into(),
+        "train.checkpoint_every=2".into(),
+        "train.validate_every=2".into(),
+    ]);
+    let args = train_mini_args(&sets);
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    ok(&args);
+    assert_eq!(last_step(&run.join("selector")), 2);
+    let report = dir.path().join("offline");
+    ok(&[
+        "eval",
+        "offline",
+        "--checkpoint",
+        run.to_str().unwrap(),
+        "--labels",
+        &labels,
+        "--out",
+        report.to_str().unwrap(),
+    ]);
+    assert!(report.join("metrics.json").is_file());
+}
