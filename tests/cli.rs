@@ -3,7 +3,7 @@
 use std::path::Path;
 
 mod common;
-use common::{ok, sparkvla};
+use common::{copy_dir, ok, sparkvla};
 
 fn fails(args: &[&str]) -> String {
     let out = sparkvla(args);
@@ -161,19 +161,6 @@ fn an_unknown_label_config_key_is_named() {
         &config.display().to_string(),
     ]);
     assert!(err.contains("horizn"), "{err}");
-}
-
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for entry in std::fs::read_dir(from).unwrap() {
-        let entry = entry.unwrap();
-        let target = to.join(entry.file_name());
-        if entry.path().is_dir() {
-            copy_dir(&entry.path(), &target);
-        } else {
-            std::fs::copy(entry.path(), target).unwrap();
-        }
-    }
 }
 
 #[test]

@@ -7,7 +7,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 mod common;
-use common::{ok, sparkvla, train_mini_args};
+use common::{copy_dir, ok, sparkvla, train_mini_args};
 
 /// A mixed synthetic dataset and its labels; returns the label directory.
 fn labels(dir: &Path, name: &str, seed: &str) -> String {
@@ -124,19 +124,6 @@ fn configuration_mistakes_are_one_line_errors() {
         assert!(stderr.contains(expected), "{extra:?}: {stderr}");
     }
     assert!(!run.join("planner").exists());
-}
-
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for entry in std::fs::read_dir(from).unwrap() {
-        let entry = entry.unwrap();
-        let target = to.join(entry.file_name());
-        if entry.file_type().unwrap().is_dir() {
-            copy_dir(&entry.path(), &target);
-        } else {
-            std::fs::copy(entry.path(), target).unwrap();
-        }
-    }
 }
 
 /// A dataset the `lerobot` package wrote itself (one camera as AV1 video, 64×48 frames,

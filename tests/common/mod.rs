@@ -1,5 +1,6 @@
 //! Running the `sparkvla` binary from the end-to-end tests.
 
+use std::path::Path;
 use std::process::{Command, Output};
 
 /// Runs `sparkvla` with `args`.
@@ -22,4 +23,19 @@ pub fn train_mini_args(sets: &[String]) -> Vec<String> {
         args.extend(["--set".to_string(), set.clone()]);
     }
     args
+}
+
+/// Copies the folder `from` into `to`, recursively (fixtures the tests then modify).
+#[allow(dead_code)] // not every test binary copies fixtures
+pub fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap() {
+        let entry = entry.unwrap();
+        let target = to.join(entry.file_name());
+        if entry.file_type().unwrap().is_dir() {
+            copy_dir(&entry.path(), &target);
+        } else {
+            std::fs::copy(entry.path(), target).unwrap();
+        }
+    }
 }
