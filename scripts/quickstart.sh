@@ -42,14 +42,16 @@ elapsed "pretraining, then training the planner and the selector"
     --set train.planner.steps=800 --set train.planner.warmup=80 \
     --set train.selector.steps=3000 --set train.selector.warmup=300
 "$bin" eval offline --checkpoint "$run/train" --labels "$run/labels-val" --out "$run/eval/offline"
+# The trained selector as a portable policy bundle: the closed loop below runs from it.
+"$bin" export --checkpoint "$run/train" --out "$run/policy"
 elapsed "training the stop-head baseline on the same planner, labels and budget"
 "$bin" train --config configs/mini.toml --set data.labels="$run/labels" --set data.validation="$run/labels-val" \
     --set train.run_dir="$run/train-stop-head" --set 'train.phases=["selector"]' \
     --set train.selector.planner="$run/train/planner" --set train.selector.objective=stop-head \
     --set train.selector.steps=3000 --set train.selector.warmup=300
 elapsed "closed-loop evaluation"
-"$bin" eval sim --checkpoint "$run/train" --conditions all --cases "$cases" --out "$run/eval/selector"
-"$bin" eval sim --checkpoint "$run/train" --planner oracle --conditions all --cases "$cases" \
+"$bin" eval sim --policy "$run/policy" --conditions all --cases "$cases" --out "$run/eval/selector"
+"$bin" eval sim --policy "$run/policy" --planner oracle --conditions all --cases "$cases" \
     --out "$run/eval/selector-oracle-planner" > /dev/null
 inputs=("$run/eval/selector" "$run/eval/selector-oracle-planner")
 for n in 10 25 50; do
@@ -64,5 +66,5 @@ for baseline in fixed-10-oracle fixed-25-oracle fixed-50-oracle expert; do
   inputs+=("$run/eval/$baseline")
 done
 "$bin" eval merge --out "$run/eval/all" --inputs "${inputs[@]}"
-"$bin" bench rollout --checkpoint "$run/train"
+"$bin" bench rollout --policy "$run/policy"
 elapsed "done: the comparison is in $run/eval/all/report.md"

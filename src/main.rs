@@ -35,6 +35,8 @@ enum Command {
     /// Evaluate selector checkpoints.
     #[command(subcommand)]
     Eval(commands::eval::EvalCommand),
+    /// Write a selector checkpoint as a portable policy bundle.
+    Export(commands::export::ExportArgs),
     /// Measure throughput on this machine.
     #[command(subcommand)]
     Bench(commands::bench::BenchCommand),
@@ -51,6 +53,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Collect(args) => commands::collect::run(args),
         Command::Train(args) => commands::train::run(args),
         Command::Eval(command) => commands::eval::run(command),
+        Command::Export(args) => commands::export::run(args),
         Command::Bench(command) => commands::bench::run(command),
     }
 }

@@ -189,6 +189,48 @@ fn collect_train_and_evaluate_in_the_simulator_with_resume_and_merge() {
         ok(&["eval", "merge", "--inputs", &eval_str, &shards[0], &shards[1], &head_eval, "--out", &merged]);
     assert!(printed.contains("eval merge: 5 episodes"), "{printed}");
     assert!(printed.contains("| fixed-10-oracle |") && printed.contains("| selector |"), "{printed}");
+
+    // The selector as a policy bundle, and the run moved to another path: each evaluates
+    // as the run did where it was trained, decision for decision.
+    let policy = dir.path().join("policy").display().to_string();
+    let printed = ok(&["export", "--checkpoint", &run_str, "--out", &policy]);
+    assert!(printed.contains("policy.json"), "{printed}");
+    let moved = dir.path().join("moved").join("run");
+    std::fs::create_dir_all(moved.parent().unwrap()).unwrap();
+    std::fs::rename(&run, &moved).unwrap();
+    let moved_str = moved.display().to_string();
+    let expected = decisions(&eval);
+    for (flag, source, name) in
+        [("--policy", &policy, "from-bundle"), ("--checkpoint", &moved_str, "from-moved-run")]
+    {
+        let out = dir.path().join(name);
+        let out_str = out.display().to_string();
+        let mut args = sim_args.to_vec();
+        args[2] = flag;
+        args[3] = source;
+        args[9] = &out_str;
+        ok(&args);
+        assert_eq!(decisions(&out), expected, "{name}");
+    }
+}
+
+/// Each episode's decisions and outcome, by condition and case.
+fn decisions(eval: &Path) -> Vec<(String, u64, serde_json::Value, serde_json::Value)> {
+    let text = std::fs::read_to_string(eval.join("results.jsonl")).unwrap();
+    let mut rows: Vec<_> = text
+        .lines()
+        .map(|line| {
+            let r: serde_json::Value = serde_json::from_str(line).unwrap();
+            (
+                r["condition"].as_str().unwrap().to_owned(),
+                r["case"].as_u64().unwrap(),
+                r["decisions"].clone(),
+                r["success"].clone(),
+            )
+        })
+        .collect();
+    rows.sort_by(|a, b| (&a.0, a.1).cmp(&(&b.0, b.1)));
+    rows
 }
 
 #[test]
@@ -196,7 +238,7 @@ fn simulator_mistakes_are_one_line_errors() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("x").display().to_string();
     let cases: [(&[&str], &str); 5] = [
-        (&["eval", "sim", "--out", &out], "needs --checkpoint"),
+        (&["eval", "sim", "--out", &out], "needs --policy"),
         (&["eval", "sim", "--baseline", "fixed-0-oracle", "--out", &out], "unknown baseline"),
         (
             &["eval", "sim", "--baseline", "expert", "--conditions", "foggy", "--out", &out],

@@ -14,6 +14,7 @@ use sparkvla_eval::sim::Sim;
 use sparkvla_eval::skill;
 use sparkvla_eval::task::Split;
 use sparkvla_model::device::DeviceKind;
+use sparkvla_model::selector::AnchorCache;
 
 /// `sparkvla bench rollout`.
 #[derive(Debug, Args)]
@@ -24,7 +25,10 @@ pub struct RolloutBench {
     /// Camera image side.
     #[arg(long, default_value_t = 64)]
     image_size: u32,
-    /// A selector checkpoint, to time decisions too.
+    /// A policy bundle, to time decisions too.
+    #[arg(long, conflicts_with = "checkpoint")]
+    policy: Option<PathBuf>,
+    /// A selector checkpoint (or its phase or run directory): the policy bundle inside it.
     #[arg(long)]
     checkpoint: Option<PathBuf>,
     /// Decisions to time.
@@ -80,15 +84,15 @@ pub fn rollout(args: RolloutBench) -> anyhow::Result<()> {
         rate / bare_rate
     );
 
-    if let Some(checkpoint) = &args.checkpoint {
-        let models = TrainedModels::load(checkpoint, &args.device.device()?)?;
+    if let Some(policy) = super::eval_sim::policy_of(args.policy.as_deref(), args.checkpoint.as_deref())? {
+        let models = TrainedModels::load(&policy, &args.device.device()?)?;
         let mut sim = Sim::new(models.image_size(), true)?;
         let task = Condition::Ideal.task(Split::Test, 0);
         sim.reset(&task.layout);
         let observation = sim.observe()?;
         let command = task.subtasks[0].command();
         let source = models.anchor_source(&observation, &task.instruction, &[], &command)?;
-        let anchor = models.anchor(&[source]);
+        let anchor = models.begin_subtask(&mut AnchorCache::default(), source);
         let chunk = vec![[0.0f32; 7]; models.horizon()];
         models.scores(&observation, &command, anchor.clone(), &chunk)?;
         let start = Instant::now();

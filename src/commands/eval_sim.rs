@@ -1,6 +1,6 @@
 //! `sparkvla eval sim` and `sparkvla eval merge`: closed-loop evaluation in the MuJoCo suite.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
 use clap::{Args, ValueEnum};
@@ -10,14 +10,18 @@ use sparkvla_eval::config::SuiteConfig;
 use sparkvla_eval::run::{self, DEFAULT_HORIZON, SimOptions};
 use sparkvla_eval::task::Split;
 use sparkvla_model::device::DeviceKind;
+use sparkvla_train::export::resolve_policy;
 
 use crate::progress;
 
 /// `sparkvla eval sim`.
 #[derive(Debug, Args)]
 pub struct SimArgs {
-    /// A selector checkpoint, its phase directory or its run directory (newest checkpoint);
-    /// needed by the selector policy.
+    /// A policy bundle (`sparkvla export`); needed by the selector and stop-head policies.
+    #[arg(long, conflicts_with = "checkpoint")]
+    policy: Option<PathBuf>,
+    /// A selector checkpoint, its phase directory or its run directory (newest checkpoint):
+    /// the policy bundle inside it.
     #[arg(long)]
     checkpoint: Option<PathBuf>,
     /// The suite (only `robocerebra-mini`).
@@ -90,13 +94,22 @@ fn parse_shard(text: &str) -> anyhow::Result<(usize, usize)> {
     }
 }
 
+/// The policy bundle `--policy` names, or the one inside `--checkpoint`'s selector checkpoint.
+pub fn policy_of(policy: Option<&Path>, checkpoint: Option<&Path>) -> anyhow::Result<Option<PathBuf>> {
+    Ok(match (policy, checkpoint) {
+        (Some(policy), _) => Some(policy.to_owned()),
+        (None, Some(checkpoint)) => Some(resolve_policy(checkpoint)?),
+        (None, None) => None,
+    })
+}
+
 /// Runs `sparkvla eval sim`.
 pub fn sim(args: SimArgs) -> anyhow::Result<()> {
     super::collect::check_suite(&args.suite)?;
     let conditions = Condition::parse_list(&args.conditions).map_err(anyhow::Error::msg)?;
     let baseline = Baseline::parse(&args.baseline).map_err(anyhow::Error::msg)?;
     let options = SimOptions {
-        checkpoint: args.checkpoint.clone(),
+        policy: policy_of(args.policy.as_deref(), args.checkpoint.as_deref())?,
         baseline,
         planner: match args.planner {
             PlannerArg::Trained => PlannerChoice::Trained,

@@ -7,6 +7,7 @@ pub mod collect;
 pub mod dataset;
 pub mod eval;
 pub mod eval_sim;
+pub mod export;
 pub mod import;
 pub mod labels;
 pub mod train;

@@ -20,6 +20,7 @@ pub mod labels;
 pub mod lerobot;
 pub mod loader;
 mod parquet_io;
+pub mod plot;
 pub mod proposals;
 pub mod record;
 pub mod sampler;

@@ -58,6 +58,9 @@ pub struct SynthConfig {
     pub failure_rate: f64,
     /// Frames per second.
     pub fps: u32,
+    /// Factor on every state and action value, for mixes of datasets whose ranges differ
+    /// (a robot recorded in other units). Default: 1.
+    pub scale: f32,
     /// Seed.
     pub seed: u64,
 }
@@ -75,6 +78,7 @@ impl Default for SynthConfig {
             subtask_frames: (20, 40),
             failure_rate: 0.4,
             fps: 20,
+            scale: 1.0,
             seed: 7,
         }
     }
@@ -154,8 +158,11 @@ pub fn episode(config: &SynthConfig, index: usize) -> Result<Episode> {
     let mut action = Vec::with_capacity(length * da);
     for t in 0..length {
         let x = t as f32 / config.fps as f32;
-        state.extend((0..ds).map(|d| (x * (1.0 + d as f32 * 0.3) + phase).sin() * (1.0 + d as f32 * 0.1)));
-        action.extend((0..da).map(|d| 0.2 * (x * (1.0 + d as f32 * 0.3) + phase).cos()));
+        let scale = config.scale;
+        state.extend(
+            (0..ds).map(|d| scale * (x * (1.0 + d as f32 * 0.3) + phase).sin() * (1.0 + d as f32 * 0.1)),
+        );
+        action.extend((0..da).map(|d| scale * 0.2 * (x * (1.0 + d as f32 * 0.3) + phase).cos()));
     }
     let size = config.image_size;
     let mut images = Vec::with_capacity(config.cameras);

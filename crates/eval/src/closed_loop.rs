@@ -8,7 +8,7 @@
 //! the last subtask's STOP or at the step bound.
 
 use crate::condition::{Condition, RANDOMIZATION_DELAY, Randomizer};
-use crate::config::{StopConfig, SuiteConfig, Unconfirmed};
+use crate::config::{SuiteConfig, Unconfirmed};
 use crate::error::{EvalError, Result};
 use crate::executor::{Executor, ExecutorNoise, ScriptedExecutor, hold};
 use crate::policy::TrainedModels;
@@ -18,8 +18,7 @@ use crate::sim::{ACTION_DIM, Observation, Sim};
 use crate::skill;
 use crate::task::{Progress, Split, Task};
 use burn::tensor::Tensor;
-use sparkvla_model::selector::{Decision, logit};
-use sparkvla_train::config::SelectorObjective;
+use sparkvla_model::selector::{AnchorCache, Decision, SelectorObjective, logit};
 use std::time::Instant;
 
 /// Which policy ends subtasks and sizes prefixes.
@@ -120,13 +119,6 @@ impl Policy {
     }
 }
 
-/// What the policy chose at one decision.
-#[derive(Debug, PartialEq)]
-enum Choice {
-    Stop,
-    Prefix(usize),
-}
-
 /// Runs one episode of `condition`'s case `case`, rollout `rollout`.
 pub fn run_episode(
     sim: &mut Sim,
@@ -152,7 +144,7 @@ pub fn run_episode(
     let mut progress = Progress::default();
     progress.update(&task.subtasks, &sim.world());
     let mut steps = 0usize;
-    let mut sources: Vec<Tensor<2>> = Vec::new();
+    let mut anchors = AnchorCache::default();
     let mut history: Vec<String> = Vec::new();
     'subtasks: for (k, subtask) in task.subtasks.iter().enumerate() {
         let onset = steps;
@@ -160,20 +152,18 @@ pub fn run_episode(
         // The onset observation serves the planner and the subtask's first decision.
         let mut fresh = Some(sim.observe()?);
         let observation = fresh.as_ref().expect("just observed");
-        let command = match (&policy.models, policy.planner) {
+        let (command, anchor) = match (&policy.models, policy.planner) {
             (Some(models), PlannerChoice::Trained) => {
                 let (command, source) = models.plan(observation, &task.instruction, &history)?;
-                sources.push(source);
-                command
+                (command, Some(models.begin_subtask(&mut anchors, source)))
             }
             (Some(models), PlannerChoice::Oracle) => {
                 let command = subtask.command();
-                sources.push(models.anchor_source(observation, &task.instruction, &history, &command)?);
-                command
+                let source = models.anchor_source(observation, &task.instruction, &history, &command)?;
+                (command, Some(models.begin_subtask(&mut anchors, source)))
             }
-            (None, _) => subtask.command(),
+            (None, _) => (subtask.command(), None),
         };
-        let anchor = policy.models.as_ref().map(|m| m.anchor(&sources));
         history.push(command.clone());
         result.commands.push(command.clone());
         let mut stops = 0;
@@ -190,13 +180,14 @@ pub fn run_episode(
             let (choice, softmax) = match (&policy.baseline, &policy.models, &anchor) {
                 (Baseline::Selector, Some(models), Some(anchor)) => {
                     let scores = timed_scores(models, &observation, &command, anchor, &chunk, &mut result)?;
-                    let choice = selector_choice(&scores, &config.stop, config.max_prefix);
+                    let choice =
+                        config.stop.rule.decide_limited(&scores, config.stop.threshold, config.max_prefix);
                     (choice, keep_softmax.then(|| softmax(&scores)))
                 }
                 (Baseline::FixedStopHead(n), Some(models), Some(anchor)) => {
                     let scores = timed_scores(models, &observation, &command, anchor, &chunk, &mut result)?;
                     let stop = scores[0] >= logit(config.stop.threshold);
-                    (if stop { Choice::Stop } else { Choice::Prefix((*n).min(chunk.len())) }, None)
+                    (if stop { Decision::Stop } else { Decision::Prefix((*n).min(chunk.len())) }, None)
                 }
                 (Baseline::Selector | Baseline::FixedStopHead(_), _, _) => {
                     return Err(EvalError::Invalid(format!(
@@ -205,19 +196,23 @@ pub fn run_episode(
                     )));
                 }
                 (Baseline::FixedOracle(n), _, _) => (
-                    if subtask.done(&world) { Choice::Stop } else { Choice::Prefix((*n).min(chunk.len())) },
+                    if subtask.done(&world) {
+                        Decision::Stop
+                    } else {
+                        Decision::Prefix((*n).min(chunk.len()))
+                    },
                     None,
                 ),
                 (Baseline::Expert, _, _) => {
-                    (if subtask.done(&world) { Choice::Stop } else { Choice::Prefix(1) }, None)
+                    (if subtask.done(&world) { Decision::Stop } else { Decision::Prefix(1) }, None)
                 }
             };
             result.decisions.push(DecisionRecord {
                 step: steps,
                 subtask: k,
                 chosen: match choice {
-                    Choice::Stop => 0,
-                    Choice::Prefix(n) => n,
+                    Decision::Stop => 0,
+                    Decision::Prefix(n) => n,
                 },
                 done: subtask.done(&world),
                 focus_distance: Some(skill::focus_distance(subtask, &world) as f32),
@@ -225,7 +220,7 @@ pub fn run_episode(
             });
             let held;
             let actions = match choice {
-                Choice::Stop => {
+                Decision::Stop => {
                     stops += 1;
                     if stops >= confirmations {
                         break;
@@ -239,7 +234,7 @@ pub fn run_episode(
                         }
                     }
                 }
-                Choice::Prefix(n) => {
+                Decision::Prefix(n) => {
                     stops = 0;
                     &chunk[..n]
                 }
@@ -269,20 +264,6 @@ pub fn run_episode(
     result.reached = progress.reached;
     result.success = progress.success(&task.subtasks, &world);
     Ok(result)
-}
-
-/// The unified selector's choice from its scores `s_0..s_H`: STOP as `stop` decides over
-/// every prefix, otherwise the best prefix no longer than `max_prefix`.
-fn selector_choice(scores: &[f32], stop: &StopConfig, max_prefix: usize) -> Choice {
-    match stop.rule.decide_at(scores, &vec![true; scores.len()], stop.threshold) {
-        Decision::Stop => Choice::Stop,
-        Decision::Prefix(n) if n <= max_prefix => Choice::Prefix(n),
-        Decision::Prefix(_) => {
-            let allowed = &scores[1..=max_prefix.min(scores.len() - 1)];
-            let best = allowed.iter().enumerate().fold(0, |b, (i, s)| if *s > allowed[b] { i } else { b });
-            Choice::Prefix(best + 1)
-        }
-    }
 }
 
 /// A learned policy's scores for one decision, timed into `result` (only learned decisions
@@ -362,24 +343,6 @@ pub fn episode_keys(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::SuiteConfig;
-
-    #[test]
-    fn max_prefix_limits_the_prefix_and_not_the_stop() {
-        let stop = SuiteConfig::default().stop;
-        // STOP's probability σ(0 − logsumexp(−1, 3, 2, −5)) ≈ 0.04: a prefix, the best is 2.
-        let scores = [0.0, -1.0, 3.0, 2.0, -5.0];
-        assert_eq!(selector_choice(&scores, &stop, 4), Choice::Prefix(2));
-        assert_eq!(selector_choice(&scores, &stop, 1), Choice::Prefix(1));
-        // Prefix 3 is the best; with at most 2, prefix 2.
-        let scores = [0.0, -1.0, 1.0, 3.0, -5.0];
-        assert_eq!(selector_choice(&scores, &stop, 2), Choice::Prefix(2));
-        // The limit never turns STOP into a prefix, nor a prefix into STOP.
-        let scores = [9.0, -1.0, 1.0, 3.0, -5.0];
-        assert_eq!(selector_choice(&scores, &stop, 1), Choice::Stop);
-        let scores = [0.0, -9.0, -9.0, 3.0, -5.0];
-        assert_eq!(selector_choice(&scores, &stop, 2), Choice::Prefix(1));
-    }
 
     #[test]
     fn baselines_parse_back_from_their_names() {

@@ -33,10 +33,7 @@ pub enum EvalError {
     /// Reading or writing a dataset failed.
     #[error(transparent)]
     Data(#[from] sparkvla_data::DataError),
-    /// Loading a checkpoint or its training run failed.
-    #[error(transparent)]
-    Train(#[from] sparkvla_train::TrainError),
-    /// Building the model failed.
+    /// Loading a policy bundle or building its models failed.
     #[error(transparent)]
     Model(#[from] sparkvla_model::ModelError),
 }

@@ -1,29 +1,28 @@
 //! The trained models in the loop: the planner that writes each subtask command and the
 //! selector that scores `[STOP, prefix 1..H]` for the executor's chunk.
 
+use crate::collect::CAMERA_KEYS;
 use crate::error::{EvalError, Result};
 use crate::sim::{ACTION_DIM, Observation, STATE_DIM};
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 use sparkvla_data::loader::CameraImage;
-use sparkvla_data::stats::{NORM_STATS, NormStats, QuantileNormalizer};
+use sparkvla_data::stats::QuantileNormalizer;
+use sparkvla_model::bundle::{POLICY_JSON, PolicyBundle};
 use sparkvla_model::context::Commands;
 use sparkvla_model::planner::Planner;
 use sparkvla_model::preset::ModelPreset;
-use sparkvla_model::selector::{Selector, SelectorInput};
+use sparkvla_model::selector::{AnchorCache, Selector, SelectorInput, SelectorObjective};
 use sparkvla_model::tokenizer::CommandTokenizer;
-use sparkvla_model::weights::load_trainable;
-use sparkvla_train::checkpoint;
-use sparkvla_train::config::{Phase, RunConfig, SelectorObjective};
-use sparkvla_train::phases::{PlannerSource, selector_structure};
-use sparkvla_train::trainer::CONFIG;
+use sparkvla_model::transform;
 use std::path::{Path, PathBuf};
 
-/// A selector checkpoint with its planner, tokenizer and the normalisation of the data it
-/// was trained on.
+/// A policy bundle's models on a device: the planner that writes each subtask command and
+/// the selector that scores the executor's chunk, with the tokenizer and the normaliser of
+/// the data they were trained on.
 pub struct TrainedModels {
-    /// The checkpoint directory.
-    pub checkpoint: PathBuf,
-    /// Its training step.
+    /// The bundle's folder.
+    pub policy: PathBuf,
+    /// The training step of the checkpoint it was made from.
     pub step: u64,
     /// What its scores were trained for.
     pub objective: SelectorObjective,
@@ -38,55 +37,40 @@ pub struct TrainedModels {
 
 impl std::fmt::Debug for TrainedModels {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("TrainedModels")
-            .field("checkpoint", &self.checkpoint)
-            .field("step", &self.step)
-            .finish()
+        f.debug_struct("TrainedModels").field("policy", &self.policy).field("step", &self.step).finish()
     }
 }
 
 impl TrainedModels {
-    /// Loads the selector checkpoint (or a run / phase directory's newest) on `device`.
-    pub fn load(path: &Path, device: &Device) -> Result<Self> {
-        let (dir, state) = checkpoint::resolve_state(path, Phase::Selector)?;
-        let run = checkpoint::run_dir_of(&dir)?;
-        let config = RunConfig::load(&run.join(CONFIG), &[])?;
-        let planner_dir = state.planner_weights.clone().ok_or_else(|| {
-            EvalError::Invalid(format!("{}: trainer.json names no planner (planner_weights)", dir.display()))
-        })?;
-        if config.train.selector.privileged {
+    /// Loads the policy bundle in `policy` on `device`, refusing one that does not fit the
+    /// suite's robot and cameras.
+    pub fn load(policy: &Path, device: &Device) -> Result<Self> {
+        let bundle = PolicyBundle::load(policy, device)?;
+        let manifest = &bundle.manifest;
+        let suite_cameras: Vec<String> = CAMERA_KEYS.iter().map(|k| k.to_string()).collect();
+        if manifest.state_dim != STATE_DIM
+            || manifest.action_dim != ACTION_DIM
+            || manifest.cameras != suite_cameras
+        {
             return Err(EvalError::Invalid(format!(
-                "{}: a privileged probe (train.selector.privileged) reads the simulator state; it bounds the features offline and is not a policy",
-                dir.display()
+                "{}: the policy takes {} state and {} action dims and the cameras {:?}; the suite has {STATE_DIM}, {ACTION_DIM} and {:?}",
+                policy.join(POLICY_JSON).display(),
+                manifest.state_dim,
+                manifest.action_dim,
+                manifest.cameras,
+                suite_cameras
             )));
         }
-        let source = PlannerSource::resolve(&planner_dir)?;
-        let preset = config.model.clone();
-        if preset.state_dim != STATE_DIM || preset.action_dim != ACTION_DIM || preset.cameras != 2 {
-            return Err(EvalError::Invalid(format!(
-                "{}: the model takes {} state, {} action dims and {} cameras; the suite has {STATE_DIM}, {ACTION_DIM} and 2",
-                dir.display(),
-                preset.state_dim,
-                preset.action_dim,
-                preset.cameras
-            )));
-        }
-        // The normaliser the run trained with: its whole training mix's statistics.
-        let stats = NormStats::read(&run.join(NORM_STATS))?;
-        let (state_norm, action_norm) = (stats.state(), stats.actions());
-        let planner = source.load(&preset, device)?;
-        let mut selector = selector_structure(&config, &planner, device);
-        load_trainable(&mut selector, &dir.join(checkpoint::WEIGHTS))?;
         Ok(Self {
-            checkpoint: dir,
-            step: state.step,
-            objective: config.train.selector.objective,
-            selector,
-            planner,
-            tokenizer: source.tokenizer,
-            preset,
-            state_norm,
-            action_norm,
+            policy: policy.to_owned(),
+            step: manifest.step,
+            objective: manifest.objective,
+            state_norm: bundle.stats.state(),
+            action_norm: bundle.stats.actions(),
+            selector: bundle.selector,
+            planner: bundle.planner,
+            tokenizer: bundle.tokenizer,
+            preset: bundle.preset,
             device: device.clone(),
         })
     }
@@ -105,7 +89,7 @@ impl TrainedModels {
         let images: Vec<CameraImage> = observation
             .images
             .iter()
-            .zip(crate::collect::CAMERA_KEYS)
+            .zip(CAMERA_KEYS)
             .map(|(rgb, key)| CameraImage {
                 camera: key.to_string(),
                 height: observation.image_size,
@@ -113,12 +97,7 @@ impl TrainedModels {
                 rgb: rgb.clone(),
             })
             .collect();
-        Ok(sparkvla_train::batch::pixels(
-            &[&images],
-            self.preset.cameras,
-            self.preset.vision.image_size,
-            &self.device,
-        )?)
+        Ok(transform::pixels(&[&images], self.preset.cameras, self.preset.vision.image_size, &self.device)?)
     }
 
     fn normalised_state(&self, observation: &Observation) -> Vec<f32> {
@@ -168,10 +147,10 @@ impl TrainedModels {
         Ok(self.planner.anchor_sources(self.pixels(observation)?, &[prompt], &[command], self.tokenizer.pad))
     }
 
-    /// The fused anchor `α_k` of the subtasks so far, from their anchor sources in order.
-    pub fn anchor(&self, sources: &[Tensor<2>]) -> Tensor<2> {
-        let pool = Tensor::cat(sources.to_vec(), 0).unsqueeze_dim::<3>(0); // [1, k, d]
-        self.selector.anchor(pool, &[sources.len()])
+    /// Starts the next subtask of an episode from its anchor source: the fused anchor `α_k`
+    /// (`[1, d]`) of the subtasks so far, which every decision of the subtask reuses.
+    pub fn begin_subtask(&self, anchors: &mut AnchorCache, source: Tensor<2>) -> Tensor<2> {
+        anchors.begin_subtask(&self.selector, source)
     }
 
     /// Scores `s_0 … s_H` of one decision.

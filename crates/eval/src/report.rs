@@ -6,7 +6,7 @@ use crate::condition::Condition;
 use crate::results::EpisodeResult;
 use crate::task::Split;
 use serde::Serialize;
-use sparkvla_train::plot::Histogram;
+use sparkvla_data::plot::Histogram;
 use std::collections::{BTreeMap, BTreeSet};
 use std::fmt::Write;
 

@@ -27,8 +27,8 @@ pub const DEFAULT_HORIZON: usize = 50;
 /// What one `eval sim` runs.
 #[derive(Clone, Debug)]
 pub struct SimOptions {
-    /// Selector checkpoint (needed by the selector policy).
-    pub checkpoint: Option<PathBuf>,
+    /// Policy bundle (needed by the learned policies).
+    pub policy: Option<PathBuf>,
     /// The policy.
     pub baseline: Baseline,
     /// Where commands come from.
@@ -55,7 +55,8 @@ pub struct SimOptions {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 struct Settings {
     policy: String,
-    checkpoint: Option<PathBuf>,
+    /// The policy bundle's folder.
+    bundle: Option<PathBuf>,
     conditions: Vec<Condition>,
     #[serde(default = "Split::held_out")]
     split: Split,
@@ -97,17 +98,20 @@ pub fn evaluate(out: &Path, options: &SimOptions, progress: &dyn Fn(usize, usize
             options.shard.0, options.shard.1
         )));
     }
-    if options.baseline.needs_checkpoint() && options.checkpoint.is_none() {
-        return Err(EvalError::Invalid(format!("the {} policy needs --checkpoint", options.baseline.name())));
+    if options.baseline.needs_checkpoint() && options.policy.is_none() {
+        return Err(EvalError::Invalid(format!(
+            "the {} policy needs --policy (or --checkpoint)",
+            options.baseline.name()
+        )));
     }
     // The models are loaded once here to fail early and to size images and chunks.
-    let probe = options.checkpoint.as_ref().map(|c| TrainedModels::load(c, &options.device)).transpose()?;
+    let probe = options.policy.as_ref().map(|c| TrainedModels::load(c, &options.device)).transpose()?;
     if let (Some(models), Some(wanted)) = (&probe, options.baseline.objective())
         && models.objective != wanted
     {
         return Err(EvalError::Invalid(format!(
             "{} was trained with train.selector.objective = {:?}; the {} policy needs {:?}",
-            models.checkpoint.display(),
+            models.policy.display(),
             models.objective,
             options.baseline.name(),
             wanted
@@ -121,7 +125,7 @@ pub fn evaluate(out: &Path, options: &SimOptions, progress: &dyn Fn(usize, usize
     std::fs::create_dir_all(out).map_err(|e| EvalError::io(out, e))?;
     let settings = Settings {
         policy: name.clone(),
-        checkpoint: probe.as_ref().map(|m| m.checkpoint.clone()),
+        bundle: probe.as_ref().map(|m| m.policy.clone()),
         conditions: options.conditions.clone(),
         split: options.split,
         cases: options.cases,
@@ -163,7 +167,7 @@ pub fn evaluate(out: &Path, options: &SimOptions, progress: &dyn Fn(usize, usize
                 let models = match taken {
                     Some(models) => Some(models),
                     None => options
-                        .checkpoint
+                        .policy
                         .as_ref()
                         .map(|c| TrainedModels::load(c, &options.device))
                         .transpose()?,

@@ -62,6 +62,25 @@ pub enum ModelError {
         /// The cause.
         message: String,
     },
+    /// A data file (the normaliser's statistics) could not be read.
+    #[error(transparent)]
+    Data(#[from] sparkvla_data::DataError),
+    /// An input does not fit the model (camera count, image size, widths).
+    #[error("`{field}` {message}")]
+    Input {
+        /// The model's setting the input disagrees with, e.g. `model.cameras`.
+        field: String,
+        /// What the input has instead.
+        message: String,
+    },
+    /// A policy bundle is incomplete or of another format.
+    #[error("{path}: {message}")]
+    Bundle {
+        /// The file of the bundle at fault.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
     /// A tokenizer could not be loaded, built or applied.
     #[error("tokenizer {path}: {message}")]
     Tokenizer {

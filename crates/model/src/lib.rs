@@ -12,6 +12,7 @@
 
 pub mod anchor;
 pub mod backbone;
+pub mod bundle;
 pub mod context;
 pub mod device;
 pub mod error;
@@ -23,6 +24,7 @@ pub mod pruning;
 pub mod scorer;
 pub mod selector;
 pub mod tokenizer;
+pub mod transform;
 pub mod vision;
 pub mod weights;
 

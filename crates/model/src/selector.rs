@@ -313,6 +313,25 @@ impl DecisionRule {
         };
         if stop { Decision::Stop } else { Decision::Prefix(best) }
     }
+
+    /// [`Self::decide_at`] over every candidate with the prefix limited to `max_prefix`:
+    /// STOP is decided against all `H` prefixes, as trained; otherwise the best prefix no
+    /// longer than `max_prefix` runs (the closed loop's `max_prefix`).
+    ///
+    /// # Panics
+    /// If `scores` is empty or `max_prefix` is 0.
+    pub fn decide_limited(self, scores: &[f32], threshold: f32, max_prefix: usize) -> Decision {
+        assert!(max_prefix >= 1, "a prefix has at least one action");
+        match self.decide_at(scores, &vec![true; scores.len()], threshold) {
+            Decision::Prefix(n) if n > max_prefix => {
+                let allowed = &scores[1..=max_prefix.min(scores.len() - 1)];
+                let best =
+                    allowed.iter().enumerate().fold(0, |b, (i, s)| if *s > allowed[b] { i } else { b });
+                Decision::Prefix(best + 1)
+            }
+            decision => decision,
+        }
+    }
 }
 
 /// `ln(p / (1 − p))`: the logit at which a sigmoid reaches `p`.
@@ -356,9 +375,49 @@ pub fn decide_batch(scores: &Tensor<2>, valid: &Tensor<2, Bool>) -> Vec<Decision
         .collect()
 }
 
+/// The selector phase's objective.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SelectorObjective {
+    /// The stop-aware ranking loss of Algorithm 3 over `[STOP, 1..H]`.
+    Unified,
+    /// The baseline of the paper's Table 3 (a): only `s_0`, read as an independent binary
+    /// stop logit on the same context features, trained with the same stop labels and
+    /// weights; the prefix scores are not trained (a fixed horizon runs instead).
+    StopHead,
+}
+
+/// What the selector phase does with the vision tower it shares with the planner.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SelectorVision {
+    /// Frozen: the planner's features as they are.
+    Frozen,
+    /// Trained with the selector's loss (for towers trained from scratch, whose planner
+    /// phase needs little from the images).
+    Trained,
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn max_prefix_limits_the_prefix_and_not_the_stop() {
+        let rule = DecisionRule::StopProbability;
+        // STOP's probability σ(0 − logsumexp(−1, 3, 2, −5)) ≈ 0.04: a prefix, the best is 2.
+        let scores = [0.0, -1.0, 3.0, 2.0, -5.0];
+        assert_eq!(rule.decide_limited(&scores, 0.5, 4), Decision::Prefix(2));
+        assert_eq!(rule.decide_limited(&scores, 0.5, 1), Decision::Prefix(1));
+        // Prefix 3 is the best; with at most 2, prefix 2.
+        let scores = [0.0, -1.0, 1.0, 3.0, -5.0];
+        assert_eq!(rule.decide_limited(&scores, 0.5, 2), Decision::Prefix(2));
+        // The limit never turns STOP into a prefix, nor a prefix into STOP.
+        let scores = [9.0, -1.0, 1.0, 3.0, -5.0];
+        assert_eq!(rule.decide_limited(&scores, 0.5, 1), Decision::Stop);
+        let scores = [0.0, -9.0, -9.0, 3.0, -5.0];
+        assert_eq!(rule.decide_limited(&scores, 0.5, 2), Decision::Prefix(1));
+    }
 
     #[test]
     fn decide_ignores_invalid_candidates() {

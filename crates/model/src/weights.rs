@@ -279,6 +279,41 @@ pub fn load_trainable(selector: &mut Selector, path: &Path) -> Result<LoadReport
     apply_store(selector, store, path, is_trainable)
 }
 
+/// Whether a selector module path is stored when the selector phase trained the vision
+/// tower: the trainable parts and the tower.
+pub fn is_trainable_or_vision(path: &str) -> bool {
+    is_trainable(path) || path.starts_with("vision.")
+}
+
+fn trainable_or_vision_filter(path: &str, _container: &str) -> bool {
+    is_trainable_or_vision(path)
+}
+
+/// Writes the selector's own tensors: the trainable ones, and the vision tower with
+/// `with_vision` (a selector phase that trained it; otherwise it is the planner's).
+pub fn save_selector_weights(selector: &Selector, path: &Path, with_vision: bool) -> Result<(), ModelError> {
+    if !with_vision {
+        return save_trainable(selector, path);
+    }
+    let mut store =
+        SafetensorsStore::from_file(path).with_predicate(trainable_or_vision_filter).overwrite(true);
+    selector.save_into(&mut store).map_err(|e| checkpoint_error(path, e))
+}
+
+/// Reads weights written by [`save_selector_weights`] with the same `with_vision`.
+pub fn load_selector_weights(
+    selector: &mut Selector,
+    path: &Path,
+    with_vision: bool,
+) -> Result<LoadReport, ModelError> {
+    if !with_vision {
+        return load_trainable(selector, path);
+    }
+    let store =
+        SafetensorsStore::from_file(path).with_predicate(trainable_or_vision_filter).allow_partial(true);
+    apply_store(selector, store, path, is_trainable_or_vision)
+}
+
 /// Writes every tensor of `module` (LoRA factors included) under its own module
 /// paths, in burn's layout: the format of training checkpoints.
 pub fn save_module<M: ModuleSnapshot>(module: &M, path: &Path) -> Result<(), ModelError> {

@@ -2,30 +2,15 @@
 //! starting as the identity, which parameters train in selector mode, and the
 //! trainable-weight file round trip.
 
-use std::path::Path;
-
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::tensor::{Bool, Device, Tensor, TensorData};
 use sparkvla_model::context::Commands;
 use sparkvla_model::selector::LoraConfig;
 use sparkvla_model::weights::{export_merged, is_trainable, load_merged, load_trainable, save_trainable};
-use sparkvla_model::{ModelPreset, Selector, SelectorConfig, SelectorInput, decide_batch};
+use sparkvla_model::{Selector, SelectorConfig, SelectorInput, decide_batch};
 
-fn preset() -> ModelPreset {
-    ModelPreset::from_file(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/mini.toml")).unwrap()
-}
-
-fn uniform<const D: usize>(shape: [usize; D], seed: u64, device: &Device) -> Tensor<D> {
-    let count: usize = shape.iter().product();
-    let mut state = seed;
-    let values = (0..count)
-        .map(|_| {
-            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            ((state >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-        })
-        .collect();
-    Tensor::from_data(TensorData::new(values, shape), device)
-}
+mod common;
+use common::{preset, uniform};
 
 struct Batch {
     input: SelectorInput,

@@ -4,45 +4,16 @@
 use burn::tensor::{Bool, Device, Tensor, TensorData};
 use sparkvla_data::loader::{CameraImage, DecisionSample};
 use sparkvla_model::tokenizer::CommandTokenizer;
+use sparkvla_model::transform::{self, matrix};
 
 use crate::error::{Result, TrainError};
 
-/// Camera images as the vision tower takes them: RGB8 scaled to `[-1, 1]`.
+/// Camera images as the vision tower takes them (the runtime's transform).
 ///
 /// # Shapes
-/// - `images`: `b` rows of `c` images, each `[size, size, 3]` → `[b, c, 3, size, size]`
+/// - `rows`: `b` rows of `c` images, each `[size, size, 3]` → `[b, c, 3, size, size]`
 pub fn pixels(rows: &[&[CameraImage]], cameras: usize, size: usize, device: &Device) -> Result<Tensor<5>> {
-    let b = rows.len();
-    let mut values = Vec::with_capacity(b * cameras * 3 * size * size);
-    for images in rows {
-        if images.len() != cameras {
-            return Err(TrainError::config(
-                "model.cameras",
-                format!("the model takes {cameras} cameras, a sample has {}", images.len()),
-            ));
-        }
-        for image in *images {
-            if image.width as usize != size || image.height as usize != size {
-                return Err(TrainError::config(
-                    "model.vision.image_size",
-                    format!(
-                        "the model takes {size}×{size} images, camera `{}` is {}×{}",
-                        image.camera, image.width, image.height
-                    ),
-                ));
-            }
-            for channel in 0..3 {
-                values.extend(image.rgb.iter().skip(channel).step_by(3).map(|&v| f32::from(v) / 127.5 - 1.0));
-            }
-        }
-    }
-    Ok(Tensor::from_data(TensorData::new(values, [b, cameras, 3, size, size]), device))
-}
-
-/// Rows of equal width as one float tensor `[rows.len(), width]`.
-pub fn matrix(rows: &[&[f32]], width: usize, device: &Device) -> Tensor<2> {
-    let values: Vec<f32> = rows.iter().flat_map(|row| row.iter().copied()).collect();
-    Tensor::from_data(TensorData::new(values, [rows.len(), width]), device)
+    Ok(transform::pixels(rows, cameras, size, device)?)
 }
 
 /// The selector tensors of a batch besides images and anchors.

@@ -11,6 +11,7 @@ use serde::{Deserialize, Serialize};
 use sparkvla_model::ModelPreset;
 use sparkvla_model::device::DeviceKind;
 use sparkvla_model::preset::unknown_key;
+pub use sparkvla_model::selector::{SelectorObjective, SelectorVision};
 
 use sparkvla_data::loader::ChunkSource;
 
@@ -206,29 +207,6 @@ pub struct SelectorPhase {
     /// The chunk each sample is scored on: the recorded actions, or what the executor
     /// proposed at that frame for the sample's command (datasets that record proposals).
     pub chunk: ChunkSource,
-}
-
-/// The selector phase's objective.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum SelectorObjective {
-    /// The stop-aware ranking loss of Algorithm 3 over `[STOP, 1..H]`.
-    Unified,
-    /// The baseline of the paper's Table 3 (a): only `s_0`, read as an independent binary
-    /// stop logit on the same context features, trained with the same stop labels and
-    /// weights; the prefix scores are not trained (a fixed horizon runs instead).
-    StopHead,
-}
-
-/// What the selector phase does with the vision tower it shares with the planner.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum SelectorVision {
-    /// Frozen: the planner's features as they are.
-    Frozen,
-    /// Trained with the selector's loss (for towers trained from scratch, whose planner
-    /// phase needs little from the images).
-    Trained,
 }
 
 /// Peak learning rates of the selector's parameter groups (supplement: 3e-5, 3e-4, 1e-4).

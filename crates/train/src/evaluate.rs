@@ -6,7 +6,8 @@ use std::path::{Path, PathBuf};
 use burn::tensor::Device;
 use serde::Serialize;
 use sparkvla_data::stats::{NORM_STATS, NormStats};
-use sparkvla_model::weights::load_trainable;
+use sparkvla_model::selector::SelectorVision;
+use sparkvla_model::weights::load_selector_weights;
 
 use crate::checkpoint;
 use crate::config::{Phase, RunConfig};
@@ -16,8 +17,8 @@ use crate::error::{Result, TrainError};
 use crate::generation::{GenerationReport, generate_commands};
 use crate::offline::OfflineMetrics;
 use crate::phases::{AnchorSources, PlannerSource, evaluate_selector, selector_structure};
-use crate::plot::Histogram;
 use crate::trainer::CONFIG;
+use sparkvla_data::plot::Histogram;
 
 /// What `eval offline` reports.
 #[derive(Clone, Debug, PartialEq, Serialize)]
@@ -95,7 +96,8 @@ pub fn evaluate_offline(
         device,
     )?;
     let mut selector = selector_structure(&config, &planner, device);
-    load_trainable(&mut selector, &dir.join(checkpoint::WEIGHTS))?;
+    let with_vision = config.train.selector.vision == SelectorVision::Trained;
+    load_selector_weights(&mut selector, &dir.join(checkpoint::WEIGHTS), with_vision)?;
     let ids = corpus.spread(corpus.labels.table.len());
     let total = ids.len();
     let (metrics, loss, diagnostics) = evaluate_selector(

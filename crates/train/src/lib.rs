@@ -18,13 +18,13 @@ pub mod corpus;
 pub mod diagnostics;
 pub mod error;
 pub mod evaluate;
+pub mod export;
 pub mod generation;
 pub mod loss;
 pub mod metrics;
 pub mod offline;
 pub mod optim;
 pub mod phases;
-pub mod plot;
 pub mod pretrain;
 pub mod trainer;
 

@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::Phase;
 use crate::error::{Result, TrainError};
-use crate::plot::{LineChart, Series};
+use sparkvla_data::plot::{LineChart, Series};
 
 /// File name of the metrics log in a phase directory.
 pub const METRICS: &str = "metrics.jsonl";

@@ -14,7 +14,9 @@ use sparkvla_data::loader::{ChunkSource, DecisionSample};
 use sparkvla_model::context::Commands;
 use sparkvla_model::planner::{Planner, PlannerConfig};
 use sparkvla_model::tokenizer::CommandTokenizer;
-use sparkvla_model::weights::{load_module, load_planner, load_trainable, save_module, save_trainable};
+use sparkvla_model::weights::{
+    load_module, load_planner, load_selector_weights, save_module, save_selector_weights,
+};
 use sparkvla_model::{ModelPreset, Selector, SelectorInput};
 
 use crate::batch::{decision_tensors, onset_prompt, pixels};
@@ -23,6 +25,7 @@ use crate::config::{Phase, PlannerMode, RunConfig, SelectorObjective, SelectorVi
 use crate::corpus::{Corpus, unjittered};
 use crate::diagnostics::{Diagnostics, DiagnosticsAccumulator, stop_margin};
 use crate::error::{Result, TrainError};
+use crate::export::{BundleSource, POLICY_DIR};
 use crate::generation::{generate_commands, segment_onsets};
 use crate::loss::{SelectorTargets, selector_loss, stop_head_loss};
 use crate::offline::{OfflineAccumulator, OfflineMetrics};
@@ -302,6 +305,7 @@ impl PlannerSource {
 pub struct SelectorPhaseModel<'a> {
     config: &'a RunConfig,
     planner: PlannerSource,
+    bundle: Option<BundleSource>,
     anchors: AnchorSources,
     validation: Option<(&'a Corpus, Vec<SampleId>, AnchorSources)>,
     batch: usize,
@@ -363,12 +367,18 @@ impl<'a> SelectorPhaseModel<'a> {
             )),
             None => None,
         };
-        Ok(Self { config, planner: planner_source, anchors, validation, batch })
+        let bundle = BundleSource::new(config, context.corpus, planner_source.clone())?;
+        Ok(Self { config, planner: planner_source, bundle, anchors, validation, batch })
     }
 
     fn structure(&self, device: &Device) -> Result<Selector> {
         let planner = self.planner.load(&self.config.model, device)?;
         Ok(selector_structure(self.config, &planner, device))
+    }
+
+    /// Whether the phase trains the vision tower, which its checkpoints then hold.
+    fn trains_vision(&self) -> bool {
+        self.config.train.selector.vision == SelectorVision::Trained
     }
 }
 
@@ -542,12 +552,19 @@ impl PhaseModel for SelectorPhaseModel<'_> {
 
     fn load(&self, device: &Device, weights: &Path) -> Result<Selector> {
         let mut selector = self.structure(device)?;
-        load_trainable(&mut selector, weights)?;
+        load_selector_weights(&mut selector, weights, self.trains_vision())?;
         Ok(stable_param_ids(selector))
     }
 
     fn save(&self, model: &Selector, weights: &Path) -> Result<()> {
-        Ok(save_trainable(model, weights)?)
+        Ok(save_selector_weights(model, weights, self.trains_vision())?)
+    }
+
+    fn export(&self, model: &Selector, checkpoint: &Path, state: &TrainerState) -> Result<()> {
+        let Some(bundle) = &self.bundle else { return Ok(()) };
+        // `checkpoint` is the staging folder; the bundle names the checkpoint it becomes.
+        let named = checkpoint.with_file_name(checkpoint::step_name(state.step));
+        bundle.write(model, &named, state.step, false, &checkpoint.join(POLICY_DIR))
     }
 
     fn rates(&self, factor: f64) -> (ModuleLearningRate, f64) {

@@ -344,6 +344,11 @@ pub trait PhaseModel: Sync {
     ) -> Result<Option<serde_json::Map<String, serde_json::Value>>>;
     /// Extra state saved with each checkpoint.
     fn annotate(&self, state: &mut TrainerState);
+    /// Extra files written into each checkpoint (the selector's policy bundle) before it
+    /// is moved into place.
+    fn export(&self, _model: &Self::Model, _checkpoint: &Path, _state: &TrainerState) -> Result<()> {
+        Ok(())
+    }
     /// A one-line description for the log.
     fn describe(&self, model: &Self::Model) -> String;
     /// Where the training samples' chunks come from.
@@ -618,6 +623,7 @@ impl PhaseContext<'_> {
                 phase.annotate(&mut state);
                 let written = checkpoint::write(&self.dir, &state, |dir| {
                     phase.save(&model, &dir.join(checkpoint::WEIGHTS))?;
+                    phase.export(&model, dir, &state)?;
                     let path = dir.join(checkpoint::OPTIMIZER);
                     optimizer
                         .save(&path)

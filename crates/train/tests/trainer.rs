@@ -273,3 +273,63 @@ fn the_planner_phase_starts_from_the_pretrained_weights() {
     let patch = "vision_tower.embeddings.patch_embedding.weight";
     assert_ne!(fresh[patch], planner[patch], "pretraining changed the vision tower");
 }
+
+#[test]
+fn every_selector_checkpoint_carries_a_policy_bundle_normalised_by_the_whole_mix() {
+    use sparkvla_data::stats::NormStats;
+    use sparkvla_model::bundle::PolicyBundle;
+    let root = tempfile::tempdir().unwrap();
+    // Two datasets whose states and actions spread differently.
+    let mut datasets = Vec::new();
+    let mut paths = Vec::new();
+    for (name, seed, frames) in [("narrow", 11, (8, 14)), ("wide", 97, (20, 40))] {
+        let data = root.path().join(name);
+        let synth = SynthConfig {
+            episodes: 4,
+            kind: SynthKind::Mixed,
+            seed,
+            subtask_frames: frames,
+            ..SynthConfig::default()
+        };
+        synth::write_dataset(&data, &synth, &|| {}).unwrap();
+        datasets.push(Dataset::open(&data).unwrap());
+        paths.push(data.display().to_string());
+    }
+    let label_config = LabelConfig { horizon: 50, ..LabelConfig::default() };
+    let report = LabelBuilder::new(&label_config).build(&datasets).unwrap();
+    let labels = root.path().join("labels");
+    LabelSet::from_build(report, &label_config, &datasets, &paths).write(&labels).unwrap();
+    let run = root.path().join("run");
+    train(&config(&labels, &run, &[]), &StopAfter::new(&[])).unwrap();
+
+    // As written to disk, so the comparison is exact.
+    let mix = root.path().join("mix.json");
+    NormStats::compute(&datasets).unwrap().write(&mix).unwrap();
+    let mix = NormStats::read(&mix).unwrap();
+    for dataset in &datasets {
+        assert_ne!(
+            NormStats::compute(std::slice::from_ref(dataset)).unwrap().state(),
+            mix.state(),
+            "the ranges differ"
+        );
+    }
+    let device = burn::tensor::Device::flex();
+    // Building the models to load them draws from burn's process-wide generator too.
+    let _alone = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner());
+    for step in [2, 4] {
+        let checkpoint = checkpoint::checkpoints_dir(&run.join("selector")).join(step_name(step));
+        let policy = PolicyBundle::load(&checkpoint.join("policy"), &device).unwrap();
+        assert_eq!(policy.manifest.step, step);
+        assert!(
+            policy.manifest.source_checkpoint.ends_with(&step_name(step)),
+            "{}",
+            policy.manifest.source_checkpoint
+        );
+        // The normaliser the closed loop reads is the one training used: the whole mix's.
+        assert_eq!(policy.stats, mix);
+    }
+    assert_eq!(
+        sparkvla_train::export::resolve_policy(&run).unwrap(),
+        checkpoint::checkpoints_dir(&run.join("selector")).join(step_name(4)).join("policy")
+    );
+}
