@@ -37,6 +37,8 @@ enum Command {
     Eval(commands::eval::EvalCommand),
     /// Write a selector checkpoint as a portable policy bundle.
     Export(commands::export::ExportArgs),
+    /// Serve a policy bundle over openpi's websocket protocol.
+    Serve(commands::serve::ServeArgs),
     /// Measure throughput on this machine.
     #[command(subcommand)]
     Bench(commands::bench::BenchCommand),
@@ -54,6 +56,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Train(args) => commands::train::run(args),
         Command::Eval(command) => commands::eval::run(command),
         Command::Export(args) => commands::export::run(args),
+        Command::Serve(args) => commands::serve::run(args),
         Command::Bench(command) => commands::bench::run(command),
     }
 }

@@ -237,7 +237,7 @@ fn decisions(eval: &Path) -> Vec<(String, u64, serde_json::Value, serde_json::Va
 fn simulator_mistakes_are_one_line_errors() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("x").display().to_string();
-    let cases: [(&[&str], &str); 5] = [
+    let cases: [(&[&str], &str); 8] = [
         (&["eval", "sim", "--out", &out], "needs --policy"),
         (&["eval", "sim", "--baseline", "fixed-0-oracle", "--out", &out], "unknown baseline"),
         (
@@ -246,6 +246,9 @@ fn simulator_mistakes_are_one_line_errors() {
         ),
         (&["eval", "sim", "--baseline", "expert", "--shard", "2/2", "--out", &out], "--shard"),
         (&["collect", "--suite", "libero", "--episodes", "1", "--out", &out], "unknown suite"),
+        (&["serve", "--policy", &out, "--port", "0"], "not a policy bundle"),
+        (&["eval", "sim", "--policy", &out, "--out", &out], "not a policy bundle"),
+        (&["export", "--checkpoint", &out, "--out", &out], "neither a checkpoint"),
     ];
     for (args, expected) in cases {
         let result = sparkvla(args);

@@ -32,6 +32,8 @@ pub enum BenchCommand {
     /// Control steps per second of the MuJoCo suite with both cameras rendered, and
     /// selector decisions per second.
     Rollout(super::bench_rollout::RolloutBench),
+    /// Decide round trips through `sparkvla serve` on loopback, beside the in-process decision.
+    Serve(super::bench_serve::ServeBench),
 }
 
 #[derive(Debug, Args)]
@@ -98,6 +100,7 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Import(args) => import(args),
         BenchCommand::Scorer(args) => super::bench_model::scorer(args),
         BenchCommand::Rollout(args) => super::bench_rollout::rollout(args),
+        BenchCommand::Serve(args) => super::bench_serve::run(args),
         BenchCommand::Selector(args) => super::bench_model::selector(args),
     }
 }

@@ -3,6 +3,7 @@
 pub mod bench;
 pub mod bench_model;
 pub mod bench_rollout;
+pub mod bench_serve;
 pub mod collect;
 pub mod dataset;
 pub mod eval;
@@ -10,6 +11,7 @@ pub mod eval_sim;
 pub mod export;
 pub mod import;
 pub mod labels;
+pub mod serve;
 pub mod train;
 
 /// Cores of this machine (parallel episodes by default).

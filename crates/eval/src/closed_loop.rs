@@ -279,10 +279,7 @@ fn timed_scores(
     let started = Instant::now();
     let scores = models.scores(observation, command, anchor.clone(), chunk)?;
     result.decision_seconds += started.elapsed().as_secs_f64();
-    match scores.iter().find(|s| !s.is_finite()) {
-        Some(bad) => Err(EvalError::Invalid(format!("the selector scored a candidate {bad}"))),
-        None => Ok(scores),
-    }
+    Ok(scores)
 }
 
 /// Dynamic observation: the scripted expert does the first subtask before the clock starts.

@@ -21,6 +21,7 @@ pub mod planner;
 pub mod preset;
 pub mod pretrain;
 pub mod pruning;
+pub mod runtime;
 pub mod scorer;
 pub mod selector;
 pub mod tokenizer;
