@@ -212,6 +212,29 @@ fn collect_train_and_evaluate_in_the_simulator_with_resume_and_merge() {
         ok(&args);
         assert_eq!(decisions(&out), expected, "{name}");
     }
+
+    // The same episodes with the models behind `sparkvla serve`: the loop here, the models
+    // there, the same decisions.
+    let mut server = std::process::Command::new(env!("CARGO_BIN_EXE_sparkvla"))
+        .args(["serve", "--policy", &policy, "--port", "0", "--workers", "1"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    std::io::BufRead::read_line(&mut std::io::BufReader::new(server.stdout.take().unwrap()), &mut line)
+        .unwrap();
+    let url =
+        format!("ws://{}", line.split("ws://").nth(1).and_then(|l| l.split_whitespace().next()).unwrap());
+    let remote = dir.path().join("from-server").display().to_string();
+    let mut args = sim_args.to_vec();
+    args.splice(2..4, ["--remote", url.as_str()]);
+    args[9] = &remote;
+    let outcome = sparkvla(&args);
+    server.kill().unwrap();
+    server.wait().unwrap();
+    assert!(outcome.status.success(), "{}", String::from_utf8_lossy(&outcome.stderr));
+    assert_eq!(decisions(Path::new(&remote)), expected, "through the server");
 }
 
 /// Each episode's decisions and outcome, by condition and case.

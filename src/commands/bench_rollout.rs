@@ -91,17 +91,18 @@ pub fn rollout(args: RolloutBench) -> anyhow::Result<()> {
         sim.reset(&task.layout);
         let observation = sim.observe()?;
         let command = task.subtasks[0].command();
-        let source = models.anchor_source(&observation, &task.instruction, &[], &command)?;
-        let anchor = models.begin_subtask(&mut AnchorCache::default(), source);
+        let mut anchors = AnchorCache::default();
+        let (_, anchor) =
+            models.begin_subtask(&mut anchors, &observation, &task.instruction, &[], Some(&command))?;
         let chunk = vec![[0.0f32; 7]; models.horizon()];
-        models.scores(&observation, &command, anchor.clone(), &chunk)?;
+        models.scores(&observation, &command, anchor.as_ref(), &chunk)?;
         let start = Instant::now();
         for _ in 0..args.decisions {
-            models.scores(&observation, &command, anchor.clone(), &chunk)?;
+            models.scores(&observation, &command, anchor.as_ref(), &chunk)?;
         }
         let per_second = args.decisions as f64 / start.elapsed().as_secs_f64();
         let plan_start = Instant::now();
-        models.plan(&observation, &task.instruction, &[])?;
+        models.begin_subtask(&mut AnchorCache::default(), &observation, &task.instruction, &[], None)?;
         println!(
             "selector decisions ({}, step {}): {per_second:.1} decisions/s ({:.1} ms each); one planner command {:.0} ms",
             args.device,

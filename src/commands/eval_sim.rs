@@ -24,6 +24,10 @@ pub struct SimArgs {
     /// the policy bundle inside it.
     #[arg(long)]
     checkpoint: Option<PathBuf>,
+    /// A `sparkvla serve` to drive instead (`ws://host:port`): the loop runs here, the models
+    /// there; the decisions are the bundle's in process.
+    #[arg(long, conflicts_with_all = ["policy", "checkpoint"])]
+    remote: Option<String>,
     /// The suite (only `robocerebra-mini`).
     #[arg(long, default_value = "robocerebra-mini")]
     suite: String,
@@ -110,6 +114,7 @@ pub fn sim(args: SimArgs) -> anyhow::Result<()> {
     let baseline = Baseline::parse(&args.baseline).map_err(anyhow::Error::msg)?;
     let options = SimOptions {
         policy: policy_of(args.policy.as_deref(), args.checkpoint.as_deref())?,
+        remote: args.remote.clone(),
         baseline,
         planner: match args.planner {
             PlannerArg::Trained => PlannerChoice::Trained,

@@ -145,6 +145,9 @@ pub fn run_episode(
     progress.update(&task.subtasks, &sim.world());
     let mut steps = 0usize;
     let mut anchors = AnchorCache::default();
+    if let Some(models) = &policy.models {
+        models.start_episode()?;
+    }
     let mut history: Vec<String> = Vec::new();
     'subtasks: for (k, subtask) in task.subtasks.iter().enumerate() {
         let onset = steps;
@@ -154,13 +157,17 @@ pub fn run_episode(
         let observation = fresh.as_ref().expect("just observed");
         let (command, anchor) = match (&policy.models, policy.planner) {
             (Some(models), PlannerChoice::Trained) => {
-                let (command, source) = models.plan(observation, &task.instruction, &history)?;
-                (command, Some(models.begin_subtask(&mut anchors, source)))
+                models.begin_subtask(&mut anchors, observation, &task.instruction, &history, None)?
             }
             (Some(models), PlannerChoice::Oracle) => {
                 let command = subtask.command();
-                let source = models.anchor_source(observation, &task.instruction, &history, &command)?;
-                (command, Some(models.begin_subtask(&mut anchors, source)))
+                models.begin_subtask(
+                    &mut anchors,
+                    observation,
+                    &task.instruction,
+                    &history,
+                    Some(&command),
+                )?
             }
             (None, _) => (subtask.command(), None),
         };
@@ -177,25 +184,27 @@ pub fn run_episode(
             };
             let world = sim.world();
             let chunk = executor.propose(&command, &observation, &world, policy.horizon);
-            let (choice, softmax) = match (&policy.baseline, &policy.models, &anchor) {
-                (Baseline::Selector, Some(models), Some(anchor)) => {
-                    let scores = timed_scores(models, &observation, &command, anchor, &chunk, &mut result)?;
+            let (choice, softmax) = match (&policy.baseline, &policy.models) {
+                (Baseline::Selector, Some(models)) => {
+                    let scores =
+                        timed_scores(models, &observation, &command, anchor.as_ref(), &chunk, &mut result)?;
                     let choice =
                         config.stop.rule.decide_limited(&scores, config.stop.threshold, config.max_prefix);
                     (choice, keep_softmax.then(|| softmax(&scores)))
                 }
-                (Baseline::FixedStopHead(n), Some(models), Some(anchor)) => {
-                    let scores = timed_scores(models, &observation, &command, anchor, &chunk, &mut result)?;
+                (Baseline::FixedStopHead(n), Some(models)) => {
+                    let scores =
+                        timed_scores(models, &observation, &command, anchor.as_ref(), &chunk, &mut result)?;
                     let stop = scores[0] >= logit(config.stop.threshold);
                     (if stop { Decision::Stop } else { Decision::Prefix((*n).min(chunk.len())) }, None)
                 }
-                (Baseline::Selector | Baseline::FixedStopHead(_), _, _) => {
+                (Baseline::Selector | Baseline::FixedStopHead(_), None) => {
                     return Err(EvalError::Invalid(format!(
                         "the {} policy needs a checkpoint",
                         policy.baseline.name()
                     )));
                 }
-                (Baseline::FixedOracle(n), _, _) => (
+                (Baseline::FixedOracle(n), _) => (
                     if subtask.done(&world) {
                         Decision::Stop
                     } else {
@@ -203,7 +212,7 @@ pub fn run_episode(
                     },
                     None,
                 ),
-                (Baseline::Expert, _, _) => {
+                (Baseline::Expert, _) => {
                     (if subtask.done(&world) { Decision::Stop } else { Decision::Prefix(1) }, None)
                 }
             };
@@ -272,12 +281,12 @@ fn timed_scores(
     models: &TrainedModels,
     observation: &Observation,
     command: &str,
-    anchor: &Tensor<2>,
+    anchor: Option<&Tensor<2>>,
     chunk: &[[f32; ACTION_DIM]],
     result: &mut EpisodeResult,
 ) -> Result<Vec<f32>> {
     let started = Instant::now();
-    let scores = models.scores(observation, command, anchor.clone(), chunk)?;
+    let scores = models.scores(observation, command, anchor, chunk)?;
     result.decision_seconds += started.elapsed().as_secs_f64();
     Ok(scores)
 }

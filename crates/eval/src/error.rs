@@ -33,6 +33,9 @@ pub enum EvalError {
     /// Reading or writing a dataset failed.
     #[error(transparent)]
     Data(#[from] sparkvla_data::DataError),
+    /// The policy server failed or refused a request.
+    #[error(transparent)]
+    Remote(#[from] sparkvla_serve::ClientError),
     /// Loading a policy bundle or building its models failed.
     #[error(transparent)]
     Model(#[from] sparkvla_model::ModelError),

@@ -27,8 +27,10 @@ pub const DEFAULT_HORIZON: usize = 50;
 /// What one `eval sim` runs.
 #[derive(Clone, Debug)]
 pub struct SimOptions {
-    /// Policy bundle (needed by the learned policies).
+    /// Policy bundle (the learned policies need it or `remote`).
     pub policy: Option<PathBuf>,
+    /// A policy server's URL (`ws://host:port`) to drive instead of a bundle in process.
+    pub remote: Option<String>,
     /// The policy.
     pub baseline: Baseline,
     /// Where commands come from.
@@ -57,6 +59,9 @@ struct Settings {
     policy: String,
     /// The policy bundle's folder.
     bundle: Option<PathBuf>,
+    /// The policy server, where the run drove one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    remote: Option<String>,
     conditions: Vec<Condition>,
     #[serde(default = "Split::held_out")]
     split: Split,
@@ -98,20 +103,27 @@ pub fn evaluate(out: &Path, options: &SimOptions, progress: &dyn Fn(usize, usize
             options.shard.0, options.shard.1
         )));
     }
-    if options.baseline.needs_checkpoint() && options.policy.is_none() {
+    if options.baseline.needs_checkpoint() && options.policy.is_none() && options.remote.is_none() {
         return Err(EvalError::Invalid(format!(
-            "the {} policy needs --policy (or --checkpoint)",
+            "the {} policy needs --policy (or --checkpoint, or --remote)",
             options.baseline.name()
         )));
     }
     // The models are loaded once here to fail early and to size images and chunks.
-    let probe = options.policy.as_ref().map(|c| TrainedModels::load(c, &options.device)).transpose()?;
+    let load = || -> Result<Option<TrainedModels>> {
+        match (&options.remote, &options.policy) {
+            (Some(url), _) => TrainedModels::connect(url).map(Some),
+            (None, Some(policy)) => TrainedModels::load(policy, &options.device).map(Some),
+            (None, None) => Ok(None),
+        }
+    };
+    let probe = load()?;
     if let (Some(models), Some(wanted)) = (&probe, options.baseline.objective())
         && models.objective != wanted
     {
         return Err(EvalError::Invalid(format!(
             "{} was trained with train.selector.objective = {:?}; the {} policy needs {:?}",
-            models.policy.display(),
+            models.source,
             models.objective,
             options.baseline.name(),
             wanted
@@ -125,7 +137,8 @@ pub fn evaluate(out: &Path, options: &SimOptions, progress: &dyn Fn(usize, usize
     std::fs::create_dir_all(out).map_err(|e| EvalError::io(out, e))?;
     let settings = Settings {
         policy: name.clone(),
-        bundle: probe.as_ref().map(|m| m.policy.clone()),
+        bundle: if options.remote.is_some() { None } else { options.policy.clone() },
+        remote: options.remote.clone(),
         conditions: options.conditions.clone(),
         split: options.split,
         cases: options.cases,
@@ -166,11 +179,7 @@ pub fn evaluate(out: &Path, options: &SimOptions, progress: &dyn Fn(usize, usize
                 let taken = init.lock().unwrap_or_else(|p| p.into_inner()).take();
                 let models = match taken {
                     Some(models) => Some(models),
-                    None => options
-                        .policy
-                        .as_ref()
-                        .map(|c| TrainedModels::load(c, &options.device))
-                        .transpose()?,
+                    None => load()?,
                 };
                 let policy = Policy { baseline: options.baseline.clone(), planner, models, horizon };
                 Ok((Sim::new(image_size, true)?, policy))

@@ -13,14 +13,20 @@
 //!   executor's `chunk` `[H, action_dim]` → `{"stop", "prefix", "hold", "scores", "command"}`
 //!   with the STOP confirmation window applied per connection (`stop` only when confirmed;
 //!   `hold` steps to wait while a STOP awaits its confirmation);
+//! - **score** (`"request": "score"`): as decide, only the scores, the window untouched (for
+//!   harnesses that read the scores themselves, and `eval sim --remote`);
 //! - `{"__ctrl__": "episode_start" | "episode_end"}` resets the connection's episode.
+//!
+//! A plan request with a `command` takes it instead of planning (an oracle's commands).
 //!
 //! A request that cannot be served is answered with a **text** frame naming the key and the
 //! problem, and the connection goes on.
 
+pub mod client;
 pub mod protocol;
 pub mod server;
 pub mod session;
 
+pub use client::{ClientError, PolicyClient};
 pub use server::{RuntimePool, ServeOptions, serve};
 pub use session::{DecisionSettings, Session};

@@ -18,7 +18,10 @@ pub const CHUNK: &str = "chunk";
 pub const INSTRUCTION: &str = "instruction";
 /// The key of an explicit command history (optional; the session keeps its own).
 pub const HISTORY: &str = "history";
-/// The key naming the request (`plan` or `decide`; inferred from the keys without it).
+/// The key of a given command in a plan request (an oracle's; optional): the server takes it
+/// instead of planning and keeps its anchor. Also the command in replies.
+pub const COMMAND: &str = "command";
+/// The key naming the request (`plan`, `decide` or `score`; inferred from the keys without it).
 pub const REQUEST: &str = "request";
 /// openpi's control key (`episode_start`, `episode_end`).
 pub const CONTROL: &str = "__ctrl__";
@@ -96,8 +99,13 @@ impl Session {
         match kind.as_str() {
             "plan" => self.plan(frame, runtime),
             "decide" => self.decide(frame, runtime, settings),
+            "score" => {
+                let scores = self.scores(frame, runtime)?.1;
+                Ok(map(vec![("scores", float_array(&scores, &[scores.len()]))]))
+            }
             other => {
-                Err(RequestError::new(REQUEST, format!("unknown request {other:?} (plan or decide)")).into())
+                Err(RequestError::new(REQUEST, format!("unknown request {other:?} (plan, decide or score)"))
+                    .into())
             }
         }
     }
@@ -115,7 +123,14 @@ impl Session {
             self.history = history;
             self.anchors = AnchorCache::default();
         }
-        let (command, source) = runtime.plan(&images, &state, &instruction, &self.history)?;
+        let (command, source) = match frame.get(COMMAND) {
+            Some(_) => {
+                let command = frame.text(COMMAND)?;
+                let source = runtime.anchor_source(&images, &state, &instruction, &self.history, &command)?;
+                (command, source)
+            }
+            None => runtime.plan(&images, &state, &instruction, &self.history)?,
+        };
         let anchor = runtime.begin_subtask(&mut self.anchors, source);
         self.history.push(command.clone());
         self.current = Some((command.clone(), anchor));
@@ -134,26 +149,8 @@ impl Session {
         runtime: &PolicyRuntime,
         settings: &DecisionSettings,
     ) -> Result<Value, SessionError> {
-        let Some((command, anchor)) = self.current.clone() else {
-            return Err(RequestError::new(
-                REQUEST,
-                "decide before any plan: send a plan request at the subtask's onset",
-            )
-            .into());
-        };
-        let images = images(frame, runtime)?;
-        let state = state(frame, runtime)?;
-        let (horizon, action_dim) = (runtime.horizon(), runtime.manifest().action_dim);
-        let chunk = frame.array(CHUNK)?;
-        if chunk.shape != [horizon, action_dim] {
-            return Err(RequestError::new(
-                CHUNK,
-                format!("shape {:?}, expected [{horizon}, {action_dim}]", chunk.shape),
-            )
-            .into());
-        }
-        let chunk = chunk.floats(CHUNK)?;
-        let scores = runtime.scores(&images, &state, &command, anchor, &chunk)?;
+        let (command, scores) = self.scores(frame, runtime)?;
+        let horizon = runtime.horizon();
         let decision = match runtime.manifest().objective {
             SelectorObjective::Unified => {
                 settings.rule.decide_limited(&scores, settings.threshold, settings.max_prefix)
@@ -186,6 +183,31 @@ impl Session {
             ("scores", float_array(&scores, &[scores.len()])),
             ("command", Value::from(command.as_str())),
         ]))
+    }
+
+    /// The current subtask's command and the selector's scores of the frame's chunk.
+    fn scores(&self, frame: &Frame, runtime: &PolicyRuntime) -> Result<(String, Vec<f32>), SessionError> {
+        let Some((command, anchor)) = self.current.clone() else {
+            return Err(RequestError::new(
+                REQUEST,
+                "a decision before any plan: send a plan request at the subtask's onset",
+            )
+            .into());
+        };
+        let images = images(frame, runtime)?;
+        let state = state(frame, runtime)?;
+        let (horizon, action_dim) = (runtime.horizon(), runtime.manifest().action_dim);
+        let chunk = frame.array(CHUNK)?;
+        if chunk.shape != [horizon, action_dim] {
+            return Err(RequestError::new(
+                CHUNK,
+                format!("shape {:?}, expected [{horizon}, {action_dim}]", chunk.shape),
+            )
+            .into());
+        }
+        let chunk = chunk.floats(CHUNK)?;
+        let scores = runtime.scores(&images, &state, &command, anchor, &chunk)?;
+        Ok((command, scores))
     }
 }
 
