@@ -71,12 +71,8 @@ impl Session {
         runtime: &PolicyRuntime,
         settings: &DecisionSettings,
     ) -> Result<Value, SessionError> {
-        if let Some(control) = frame.get(CONTROL) {
-            let control = match control {
-                Value::String(s) => s.as_str().unwrap_or_default().to_owned(),
-                _ => String::new(),
-            };
-            return match control.as_str() {
+        if frame.get(CONTROL).is_some() {
+            return match frame.text(CONTROL)?.as_str() {
                 "episode_start" | "episode_end" | "reset" => {
                     *self = Self::default();
                     Ok(map(vec![("ok", Value::Boolean(true))]))

@@ -188,6 +188,14 @@ fn a_client_plans_decides_and_is_told_what_is_wrong_without_losing_the_connectio
         // The connection goes on.
         ask(&mut client, request(&preset, "decide", |_| {})).unwrap();
     }
+    // openpi's control frame, its value as str or as bytes, starts the episode over.
+    for value in [Value::from("episode_start"), Value::Binary(b"episode_end".to_vec())] {
+        let reply = ask(&mut client, encode(&map(vec![("__ctrl__", value)]))).unwrap();
+        assert_eq!(field(&reply, "ok").as_bool(), Some(true));
+        let after = ask(&mut client, request(&preset, "decide", |_| {})).unwrap_err();
+        assert!(after.contains("before any plan"), "{after}");
+        ask(&mut client, request(&preset, "plan", |_| {})).unwrap();
+    }
     // A frame over the limit is refused with a text frame before the connection closes.
     let (mut small, _) = connect(&start(&policy, 1024));
     let text = ask(&mut small, request(&preset, "plan", |_| {})).unwrap_err();
