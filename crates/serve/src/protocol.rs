@@ -95,8 +95,8 @@ impl Frame {
         };
         let mut entries = Vec::with_capacity(map.len());
         for (key, value) in map {
-            let key = key_text(&key)
-                .ok_or_else(|| RequestError::new("<frame>", "a key is neither str nor bytes"))?;
+            let key =
+                text(&key).ok_or_else(|| RequestError::new("<frame>", "a key is neither str nor bytes"))?;
             entries.push((key, value));
         }
         Ok(Self { entries })
@@ -138,10 +138,6 @@ impl Frame {
     }
 }
 
-fn key_text(key: &Value) -> Option<String> {
-    text(key)
-}
-
 fn text(value: &Value) -> Option<String> {
     match value {
         Value::String(s) => s.as_str().map(str::to_owned),
@@ -156,7 +152,7 @@ fn ndarray(value: &Value, key: &str) -> Result<NdArray, RequestError> {
     let Value::Map(map) = value else {
         return Err(RequestError::new(key, "expected a numpy array (msgpack_numpy's __ndarray__ map)"));
     };
-    let field = |name: &str| map.iter().find(|(k, _)| key_text(k).as_deref() == Some(name)).map(|(_, v)| v);
+    let field = |name: &str| map.iter().find(|(k, _)| text(k).as_deref() == Some(name)).map(|(_, v)| v);
     if field("__ndarray__") != Some(&Value::Boolean(true)) {
         let found = if field("__npgeneric__").is_some() { "a numpy scalar" } else { "a map" };
         return Err(RequestError::new(key, format!("expected a numpy array, found {found}")));

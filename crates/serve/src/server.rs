@@ -1,7 +1,7 @@
 //! The websocket server: one thread and one [`Session`] per connection, models shared
 //! through a small pool so that two connections infer at once on two cores.
 
-use std::net::{SocketAddr, TcpListener, TcpStream};
+use std::net::{TcpListener, TcpStream};
 use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Duration;
@@ -188,9 +188,4 @@ fn answer(
 
 fn send(socket: &mut WebSocket<TcpStream>, message: Message) -> Result<(), String> {
     socket.send(message).map_err(|e| e.to_string())
-}
-
-/// The address a listener ended up on (port 0 picks a free one).
-pub fn bound(listener: &TcpListener) -> std::io::Result<SocketAddr> {
-    listener.local_addr()
 }
