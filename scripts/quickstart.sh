@@ -41,9 +41,9 @@ elapsed "pretraining, then training the planner and the selector"
     --set train.run_dir="$run/train" --set train.pretrain.environment_weight=1 \
     --set train.planner.steps=800 --set train.planner.warmup=80 \
     --set train.selector.steps=3000 --set train.selector.warmup=300
-"$bin" eval offline --checkpoint "$run/train" --labels "$run/labels-val" --out "$run/eval/offline"
-# The trained selector as a portable policy bundle: the closed loop below runs from it.
+# The trained selector as a portable policy bundle: the evaluations below run from it.
 "$bin" export --checkpoint "$run/train" --out "$run/policy"
+"$bin" eval offline --policy "$run/policy" --labels "$run/labels-val" --out "$run/eval/offline"
 elapsed "training the stop-head baseline on the same planner, labels and budget"
 "$bin" train --config configs/mini.toml --set data.labels="$run/labels" --set data.validation="$run/labels-val" \
     --set train.run_dir="$run/train-stop-head" --set 'train.phases=["selector"]' \

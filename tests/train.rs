@@ -100,6 +100,48 @@ fn sigint_checkpoints_and_resume_then_offline_evaluation_finish_the_run() {
         metrics["metrics"]["prefix_histogram"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).sum();
     assert_eq!(histogram, metrics["metrics"]["samples"].as_u64().unwrap());
     assert!(report.join("report.md").is_file() && report.join("prefix_histogram.svg").is_file());
+
+    // The checkpoint's bundle, copied away from the run, scores the same on its own.
+    let checkpoint = run.join(format!("selector/checkpoints/step-{:07}", stopped + 2));
+    let moved = dir.path().join("elsewhere/policy");
+    copy_dir(&checkpoint.join("policy"), &moved);
+    let moved_str = moved.display().to_string();
+    let refused = sparkvla(&["eval", "offline", "--policy", &moved_str, "--labels", &validation]);
+    let stderr = String::from_utf8(refused.stderr).unwrap();
+    assert!(!refused.status.success() && stderr.trim_end().lines().count() == 1, "{stderr}");
+    assert!(stderr.contains("--policy needs --out"), "{stderr}");
+    let bundled = dir.path().join("offline-bundle");
+    let bundled_str = bundled.display().to_string();
+    let args = ["eval", "offline", "--policy", &moved_str, "--labels", &validation, "--batch", "16"];
+    let out = ok(&[&args[..], &["--out", &bundled_str]].concat());
+    assert!(out.contains(&format!("policy `{moved_str}`")), "{out}");
+    let from_bundle: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(bundled.join("metrics.json")).unwrap()).unwrap();
+    assert_eq!(from_bundle["metrics"], metrics["metrics"]);
+    assert_eq!(from_bundle["loss"], metrics["loss"]);
+    assert_eq!(from_bundle["step"], metrics["step"]);
+
+    // Without its bundle the checkpoint is scored from its run, and scores the same too.
+    std::fs::remove_dir_all(checkpoint.join("policy")).unwrap();
+    let from_run_dir = dir.path().join("offline-run");
+    let from_run_str = from_run_dir.display().to_string();
+    ok(&[
+        "eval",
+        "offline",
+        "--checkpoint",
+        &run_str,
+        "--labels",
+        &validation,
+        "--batch",
+        "16",
+        "--out",
+        &from_run_str,
+    ]);
+    let from_run: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(from_run_dir.join("metrics.json")).unwrap()).unwrap();
+    assert_eq!(from_run["metrics"], metrics["metrics"]);
+    assert_eq!(from_run["loss"], metrics["loss"]);
+    assert!(from_run["policy"].is_null() && !metrics["policy"].is_null());
 }
 
 #[test]

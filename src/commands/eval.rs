@@ -1,13 +1,13 @@
-//! `sparkvla eval`: offline metrics of a selector checkpoint on held-out labels, and the
-//! closed loop in the MuJoCo suite (`eval_sim`).
+//! `sparkvla eval`: offline metrics of a policy bundle (or a selector checkpoint) on
+//! held-out labels, and the closed loop in the MuJoCo suite (`eval_sim`).
 
 use std::path::PathBuf;
 
-use anyhow::Context;
+use anyhow::{Context, bail};
 use clap::{Args, Subcommand};
 use sparkvla_model::device::DeviceKind;
 use sparkvla_train::checkpoint::{run_dir_of, step_name};
-use sparkvla_train::evaluate::evaluate_offline;
+use sparkvla_train::evaluate::{OfflineOptions, evaluate_offline};
 
 use crate::progress;
 
@@ -25,18 +25,26 @@ pub enum EvalCommand {
 /// `sparkvla eval offline`.
 #[derive(Debug, Args)]
 pub struct OfflineArgs {
-    /// A selector checkpoint, its phase directory or its run directory (newest checkpoint).
+    /// A policy bundle (`sparkvla export`); needs `--out`.
+    #[arg(long, conflicts_with = "checkpoint", required_unless_present = "checkpoint")]
+    policy: Option<PathBuf>,
+    /// A selector checkpoint, its phase directory or its run directory (newest checkpoint):
+    /// the policy bundle inside it (the run itself for the privileged probe and for
+    /// checkpoints older than bundles).
     #[arg(long)]
-    checkpoint: PathBuf,
+    checkpoint: Option<PathBuf>,
     /// Held-out labels (`sparkvla labels build --out DIR`).
     #[arg(long)]
     labels: PathBuf,
-    /// Output directory (default: `RUN/eval/offline-step-XXXXXXX`).
+    /// Output directory (default with `--checkpoint`: `RUN/eval/offline-step-XXXXXXX`).
     #[arg(long)]
     out: Option<PathBuf>,
     /// Samples per forward pass.
     #[arg(long, default_value_t = 32)]
     batch: usize,
+    /// Episodes kept decoded while scoring (memory against decoding time).
+    #[arg(long, default_value_t = 256)]
+    episode_cache: usize,
     /// Device.
     #[arg(long, default_value = "flex")]
     device: DeviceKind,
@@ -52,9 +60,19 @@ pub fn run(command: EvalCommand) -> anyhow::Result<()> {
 }
 
 fn offline(args: OfflineArgs) -> anyhow::Result<()> {
+    let source = match (&args.policy, &args.checkpoint, &args.out) {
+        (Some(_), _, None) => bail!("--policy needs --out DIR: a policy bundle is never written into"),
+        (Some(policy), _, _) => policy,
+        (None, Some(checkpoint), _) => checkpoint,
+        (None, None, _) => unreachable!("clap requires one of them"),
+    };
+    if args.batch == 0 {
+        bail!("--batch must be at least 1");
+    }
     let device = args.device.device()?;
     let bar = progress::bar(0, "scoring", "samples");
-    let report = evaluate_offline(&args.checkpoint, &args.labels, args.batch, &device, |n, total| {
+    let options = OfflineOptions { batch: args.batch, episode_cache: args.episode_cache };
+    let report = evaluate_offline(source, &args.labels, options, &device, |n, total| {
         bar.set_length(total as u64);
         bar.inc(n as u64);
     })?;

@@ -24,6 +24,7 @@ use std::path::{Path, PathBuf};
 use burn::module::Module;
 use burn::tensor::Device;
 use serde::{Deserialize, Serialize};
+use sparkvla_data::loader::ChunkSource;
 use sparkvla_data::stats::{NORM_STATS, NormStats};
 
 use crate::error::ModelError;
@@ -86,6 +87,14 @@ pub struct PolicyManifest {
     pub preset: String,
     /// What the selector's scores were trained for.
     pub objective: SelectorObjective,
+    /// The stop term's weight `λ_stop` in the loss it trained on: what an offline
+    /// evaluation reports the loss with (1 in bundles that predate the field).
+    #[serde(default = "unit_weight")]
+    pub lambda_stop: f64,
+    /// The chunks it was scored on in training, recorded or the executor's proposals: what
+    /// an offline evaluation scores it on (`recorded` in bundles that predate the field).
+    #[serde(default)]
+    pub chunk: ChunkSource,
     /// Camera feature keys in the order the model takes them.
     pub cameras: Vec<String>,
     /// Side of the square images the vision tower takes.
@@ -108,6 +117,10 @@ pub struct PolicyManifest {
     pub source_checkpoint: String,
     /// That checkpoint's optimizer step.
     pub step: u64,
+}
+
+fn unit_weight() -> f64 {
+    1.0
 }
 
 /// What a bundle is made of, for [`write_bundle`].

@@ -7,6 +7,7 @@ use std::path::Path;
 use burn::module::Module;
 
 use burn::tensor::{Bool, Device, Tensor, TensorData};
+use sparkvla_data::loader::ChunkSource;
 use sparkvla_data::stats::{FeatureStats, NormStats, NormStatsEntries};
 use sparkvla_model::bundle::{
     self, BUILD_REVISION, BundleContents, BundlePlanner, FORMAT_VERSION, MODEL_TOML, POLICY_JSON,
@@ -30,6 +31,8 @@ fn manifest(preset: &ModelPreset, selector_weights: SelectorWeights) -> PolicyMa
         format_version: FORMAT_VERSION,
         preset: preset.name.clone(),
         objective: SelectorObjective::Unified,
+        lambda_stop: 1.0,
+        chunk: ChunkSource::Recorded,
         cameras: vec!["observation.images.agentview".into(), "observation.images.wrist".into()],
         image_size: preset.vision.image_size,
         horizon: preset.horizon,

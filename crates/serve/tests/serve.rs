@@ -9,6 +9,7 @@ use std::sync::Arc;
 use burn::tensor::Device;
 use proptest::prelude::*;
 use rmpv::Value;
+use sparkvla_data::loader::ChunkSource;
 use sparkvla_data::stats::{FeatureStats, NormStats, NormStatsEntries};
 use sparkvla_model::ModelPreset;
 use sparkvla_model::bundle::{
@@ -49,6 +50,8 @@ fn write_policy(dir: &Path) -> ModelPreset {
         format_version: FORMAT_VERSION,
         preset: preset.name.clone(),
         objective: SelectorObjective::Unified,
+        lambda_stop: 1.0,
+        chunk: ChunkSource::Recorded,
         cameras: CAMERAS.map(String::from).to_vec(),
         image_size: preset.vision.image_size,
         horizon: preset.horizon,

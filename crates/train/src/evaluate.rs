@@ -1,24 +1,29 @@
-//! `sparkvla eval offline`: a selector checkpoint scored on every sample of a
-//! held-out label set against the annotated boundaries (`Δ = 0`).
+//! `sparkvla eval offline`: a policy bundle (or a selector checkpoint) scored on every
+//! sample of a held-out label set against the annotated boundaries (`Δ = 0`).
 
 use std::path::{Path, PathBuf};
 
 use burn::tensor::Device;
 use serde::Serialize;
+use sparkvla_data::plot::Histogram;
 use sparkvla_data::stats::{NORM_STATS, NormStats};
+use sparkvla_model::bundle::PolicyBundle;
+use sparkvla_model::planner::Planner;
 use sparkvla_model::selector::SelectorVision;
+use sparkvla_model::tokenizer::CommandTokenizer;
 use sparkvla_model::weights::load_selector_weights;
+use sparkvla_model::{ModelPreset, Selector};
 
-use crate::checkpoint;
+use crate::checkpoint::{self, TrainerState};
 use crate::config::{Phase, RunConfig};
 use crate::corpus::Corpus;
 use crate::diagnostics::Diagnostics;
 use crate::error::{Result, TrainError};
+use crate::export::POLICY_DIR;
 use crate::generation::{GenerationReport, generate_commands};
 use crate::offline::OfflineMetrics;
-use crate::phases::{AnchorSources, PlannerSource, evaluate_selector, selector_structure};
+use crate::phases::{AnchorSources, PlannerSource, SelectorScoring, evaluate_selector, selector_structure};
 use crate::trainer::CONFIG;
-use sparkvla_data::plot::Histogram;
 
 /// What `eval offline` reports.
 #[derive(Clone, Debug, PartialEq, Serialize)]
@@ -27,6 +32,8 @@ pub struct OfflineReport {
     pub checkpoint: PathBuf,
     /// Its optimizer step.
     pub step: u64,
+    /// The policy bundle scored, when it was one (a checkpoint's own, or one exported).
+    pub policy: Option<PathBuf>,
     /// The labels scored.
     pub labels: PathBuf,
     /// The metrics.
@@ -43,7 +50,8 @@ impl OfflineReport {
     /// The report as Markdown.
     pub fn markdown(&self) -> String {
         format!(
-            "# Offline evaluation\n\ncheckpoint `{}` (step {}), labels `{}`, annotated boundaries (Δ = 0)\n\n{}| loss | {:.4} |\n\n## Diagnostics\n\n{}\n## Planner\n\n{}",
+            "# Offline evaluation\n\n{}checkpoint `{}` (step {}), labels `{}`, annotated boundaries (Δ = 0)\n\n{}| loss | {:.4} |\n\n## Diagnostics\n\n{}\n## Planner\n\n{}",
+            self.policy.as_ref().map_or(String::new(), |p| format!("policy `{}` of ", p.display())),
             self.checkpoint.display(),
             self.step,
             self.labels.display(),
@@ -66,65 +74,131 @@ impl OfflineReport {
     }
 }
 
-/// Scores the selector checkpoint (or the run / phase directory's newest) on
+/// How `eval offline` reads the labels.
+#[derive(Clone, Copy, Debug)]
+pub struct OfflineOptions {
+    /// Samples per forward pass.
+    pub batch: usize,
+    /// Episodes kept decoded while scoring.
+    pub episode_cache: usize,
+}
+
+/// The models of an offline evaluation with what it needs to score them: from a policy
+/// bundle, or from a selector checkpoint through the bundle it carries where it has one.
+struct Scored {
+    checkpoint: PathBuf,
+    step: u64,
+    policy: Option<PathBuf>,
+    preset: ModelPreset,
+    tokenizer: CommandTokenizer,
+    stats: NormStats,
+    planner: Planner,
+    selector: Selector,
+    scoring: SelectorScoring,
+}
+
+impl Scored {
+    fn open(source: &Path, episode_cache: usize, device: &Device) -> Result<Self> {
+        if PolicyBundle::is_bundle(source) {
+            return Self::from_bundle(source, None, episode_cache, device);
+        }
+        let (dir, state) = checkpoint::resolve_state(source, Phase::Selector)?;
+        let inside = dir.join(POLICY_DIR);
+        if PolicyBundle::is_bundle(&inside) {
+            return Self::from_bundle(&inside, Some(dir), episode_cache, device);
+        }
+        // The privileged probe, and checkpoints written before they carried a bundle.
+        Self::from_run(dir, &state, device)
+    }
+
+    fn from_bundle(
+        dir: &Path,
+        checkpoint: Option<PathBuf>,
+        episode_cache: usize,
+        device: &Device,
+    ) -> Result<Self> {
+        let bundle = PolicyBundle::load(dir, device)?;
+        let manifest = &bundle.manifest;
+        let scoring = SelectorScoring {
+            objective: manifest.objective,
+            lambda_stop: manifest.lambda_stop,
+            chunk: manifest.chunk,
+            episode_cache,
+        };
+        Ok(Self {
+            checkpoint: checkpoint.unwrap_or_else(|| PathBuf::from(&manifest.source_checkpoint)),
+            step: manifest.step,
+            policy: Some(dir.to_owned()),
+            preset: bundle.preset,
+            tokenizer: bundle.tokenizer,
+            stats: bundle.stats,
+            planner: bundle.planner,
+            selector: bundle.selector,
+            scoring,
+        })
+    }
+
+    fn from_run(dir: PathBuf, state: &TrainerState, device: &Device) -> Result<Self> {
+        let run = checkpoint::run_dir_of(&dir)?;
+        let config = RunConfig::load(&run.join(CONFIG), &[])?;
+        let planner_dir = state.planner_weights.clone().ok_or_else(|| {
+            TrainError::checkpoint(&dir, "names no planner (trainer.json: planner_weights)")
+        })?;
+        let planner_source = PlannerSource::resolve(&planner_dir)?;
+        let planner = planner_source.load(&config.model, device)?;
+        let mut selector = selector_structure(&config, &planner, device);
+        let with_vision = config.train.selector.vision == SelectorVision::Trained;
+        load_selector_weights(&mut selector, &dir.join(checkpoint::WEIGHTS), with_vision)?;
+        Ok(Self {
+            step: state.step,
+            policy: None,
+            stats: NormStats::read(&run.join(NORM_STATS))?,
+            scoring: SelectorScoring::of_run(&config),
+            preset: config.model,
+            tokenizer: planner_source.tokenizer,
+            planner,
+            selector,
+            checkpoint: dir,
+        })
+    }
+}
+
+/// Scores `source` (a policy bundle, or a selector checkpoint, phase or run directory) on
 /// every sample of the labels in `labels`. `progress` gets the samples per batch.
 pub fn evaluate_offline(
-    checkpoint: &Path,
+    source: &Path,
     labels: &Path,
-    batch: usize,
+    options: OfflineOptions,
     device: &Device,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<OfflineReport> {
-    let (dir, state) = checkpoint::resolve_state(checkpoint, Phase::Selector)?;
-    let run = checkpoint::run_dir_of(&dir)?;
-    let config = RunConfig::load(&run.join(CONFIG), &[])?;
-    let planner_dir = state
-        .planner_weights
-        .clone()
-        .ok_or_else(|| TrainError::checkpoint(&dir, "names no planner (trainer.json: planner_weights)"))?;
-    let planner_source = PlannerSource::resolve(&planner_dir)?;
-    // Held-out labels are normalised as the run's training mix was.
-    let corpus = Corpus::open(labels, &config.model)?.with_stats(NormStats::read(&run.join(NORM_STATS))?);
-    let planner = planner_source.load(&config.model, device)?;
-    let anchors = AnchorSources::compute(
-        &planner,
-        &corpus,
-        &planner_source.tokenizer,
-        &config.model,
-        batch,
-        config.data.episode_cache,
-        device,
-    )?;
-    let mut selector = selector_structure(&config, &planner, device);
-    let with_vision = config.train.selector.vision == SelectorVision::Trained;
-    load_selector_weights(&mut selector, &dir.join(checkpoint::WEIGHTS), with_vision)?;
+    let scored = Scored::open(source, options.episode_cache, device)?;
+    let (preset, batch, cache) = (&scored.preset, options.batch, options.episode_cache);
+    // Held-out labels are normalised as the training mix was.
+    let corpus = Corpus::open(labels, preset)?.with_stats(scored.stats.clone());
+    let anchors =
+        AnchorSources::compute(&scored.planner, &corpus, &scored.tokenizer, preset, batch, cache, device)?;
     let ids = corpus.spread(corpus.labels.table.len());
     let total = ids.len();
     let (metrics, loss, diagnostics) = evaluate_selector(
-        &selector,
+        &scored.selector,
         &corpus,
         &ids,
         &anchors,
-        &planner_source.tokenizer,
-        &config,
+        &scored.tokenizer,
+        (preset, &scored.scoring),
         batch,
         device,
         true,
         |n| progress(n, total),
     )?;
     let diagnostics = diagnostics.expect("asked for");
-    let planner = generate_commands(
-        &planner,
-        &corpus,
-        &planner_source.tokenizer,
-        &config.model,
-        config.data.episode_cache,
-        device,
-        |_| {},
-    )?;
+    let planner =
+        generate_commands(&scored.planner, &corpus, &scored.tokenizer, preset, cache, device, |_| {})?;
     Ok(OfflineReport {
-        checkpoint: dir,
-        step: state.step,
+        checkpoint: scored.checkpoint,
+        step: scored.step,
+        policy: scored.policy,
         labels: labels.to_owned(),
         metrics,
         loss,

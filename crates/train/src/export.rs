@@ -75,6 +75,8 @@ impl BundleSource {
             format_version: FORMAT_VERSION,
             preset: preset.name.clone(),
             objective: self.config.train.selector.objective,
+            lambda_stop: self.config.train.selector.lambda_stop,
+            chunk: self.config.train.selector.chunk,
             cameras: self.cameras.clone(),
             image_size: preset.vision.image_size,
             horizon: preset.horizon,

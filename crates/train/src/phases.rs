@@ -429,6 +429,33 @@ pub fn selector_scores(
     Ok((output.scores, tensors.valid, output.coordinates))
 }
 
+/// How a selector's samples are scored and its loss computed: from a run's configuration
+/// in training, from a policy bundle's manifest in an offline evaluation.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SelectorScoring {
+    /// What the scores are trained for.
+    pub objective: SelectorObjective,
+    /// The stop term's weight in the unified loss.
+    pub lambda_stop: f64,
+    /// The chunk each sample is scored on.
+    pub chunk: ChunkSource,
+    /// Episodes kept decoded by the loader.
+    pub episode_cache: usize,
+}
+
+impl SelectorScoring {
+    /// The scoring the selector phase of `config` trains with.
+    pub fn of_run(config: &RunConfig) -> Self {
+        let selector = &config.train.selector;
+        Self {
+            objective: selector.objective,
+            lambda_stop: selector.lambda_stop,
+            chunk: selector.chunk,
+            episode_cache: config.data.episode_cache,
+        }
+    }
+}
+
 /// Offline metrics and the mean loss of a selector over `ids` of `corpus`, with the
 /// [`Diagnostics`] when `diagnose` (a second scoring pass for the command swap).
 #[allow(clippy::too_many_arguments)]
@@ -438,14 +465,14 @@ pub fn evaluate_selector(
     ids: &[SampleId],
     anchors: &AnchorSources,
     tokenizer: &CommandTokenizer,
-    config: &RunConfig,
+    (preset, scoring): (&ModelPreset, &SelectorScoring),
     batch: usize,
     device: &Device,
     diagnose: bool,
     mut progress: impl FnMut(usize),
 ) -> Result<(OfflineMetrics, f64, Option<Diagnostics>)> {
-    let loader = corpus.loader(config.data.episode_cache, config.train.selector.chunk)?;
-    let mut accumulator = OfflineAccumulator::new(config.model.horizon);
+    let loader = corpus.loader(scoring.episode_cache, scoring.chunk)?;
+    let mut accumulator = OfflineAccumulator::new(preset.horizon);
     let mut diagnostics = DiagnosticsAccumulator::new();
     let (mut loss, mut rows) = (0.0, 0usize);
     for_each_batch(&loader, ids, batch, |mut samples| {
@@ -453,23 +480,21 @@ pub fn evaluate_selector(
             sample.labels = unjittered(sample, corpus);
         }
         let (scores, _, coordinates) =
-            selector_scores(selector, &samples, anchors, tokenizer, &config.model, device)?;
+            selector_scores(selector, &samples, anchors, tokenizer, preset, device)?;
         if diagnose {
             let values: Vec<f32> = coordinates.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32");
             diagnostics.add_coordinates(&values, values.len() / samples.len());
         }
         let targets = SelectorTargets::from_priorities(samples.iter().map(|s| &s.labels), device);
-        let objective = config.train.selector.objective;
+        let objective = scoring.objective;
         let l = match objective {
-            SelectorObjective::Unified => {
-                selector_loss(scores.clone(), &targets, config.train.selector.lambda_stop)
-            }
+            SelectorObjective::Unified => selector_loss(scores.clone(), &targets, scoring.lambda_stop),
             SelectorObjective::StopHead => stop_head_loss(scores.clone(), &targets),
         }
         .total;
         loss += f64::from(l.into_scalar::<f32>()) * samples.len() as f64;
         rows += samples.len();
-        let width = config.model.horizon + 1;
+        let width = preset.horizon + 1;
         let mut values: Vec<f32> = scores.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32");
         if objective == SelectorObjective::StopHead {
             // A stop head decides STOP when its logit is positive: flat zero prefix scores
@@ -490,7 +515,7 @@ pub fn evaluate_selector(
                 corpus,
                 anchors,
                 tokenizer,
-                config,
+                preset,
                 device,
                 &mut diagnostics,
             )?;
@@ -512,11 +537,11 @@ fn command_swap(
     corpus: &Corpus,
     anchors: &AnchorSources,
     tokenizer: &CommandTokenizer,
-    config: &RunConfig,
+    preset: &ModelPreset,
     device: &Device,
     diagnostics: &mut DiagnosticsAccumulator,
 ) -> Result<()> {
-    let width = config.model.horizon + 1;
+    let width = preset.horizon + 1;
     let mut swapped = Vec::new();
     let mut margins = Vec::new();
     for (sample, row) in samples.iter().zip(scores.chunks(width)) {
@@ -535,7 +560,7 @@ fn command_swap(
     if swapped.is_empty() {
         return Ok(());
     }
-    let (scores, _, _) = selector_scores(selector, &swapped, anchors, tokenizer, &config.model, device)?;
+    let (scores, _, _) = selector_scores(selector, &swapped, anchors, tokenizer, preset, device)?;
     let values: Vec<f32> = scores.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32");
     for ((sample, row), margin) in swapped.iter().zip(values.chunks(width)).zip(margins) {
         diagnostics.add_swap(margin, stop_margin(row, &sample.labels.valid));
@@ -600,7 +625,7 @@ impl PhaseModel for SelectorPhaseModel<'_> {
             ids,
             anchors,
             &self.planner.tokenizer,
-            self.config,
+            (&self.config.model, &SelectorScoring::of_run(self.config)),
             self.batch,
             &device,
             false,
