@@ -6,7 +6,8 @@
 use std::path::Path;
 
 mod common;
-use common::{ok, sparkvla, train_mini_args};
+use common::{copy_dir, ok, sparkvla, train_mini_args};
+use sparkvla_data::lock::OutputLock;
 
 fn collect(dir: &Path, name: &str, split: &str, kind: &str, episodes: &str) -> String {
     let out = dir.join(name).display().to_string();
@@ -172,7 +173,7 @@ fn collect_train_and_evaluate_in_the_simulator_with_resume_and_merge() {
     ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
     let head_str = head.display().to_string();
     let head_eval = dir.path().join("head-eval").display().to_string();
-    let base = ["eval", "sim", "--conditions", "ideal", "--cases", "1", "--workers", "1", "--checkpoint"];
+    let base = ["eval", "sim", "--conditions", "ideal,mix", "--cases", "1", "--workers", "1", "--checkpoint"];
     let printed =
         ok(&[&base[..], &[&head_str, "--baseline", "fixed-10-stop-head", "--out", &head_eval]].concat());
     assert!(printed.contains("| fixed-10-stop-head |"), "{printed}");
@@ -187,7 +188,7 @@ fn collect_train_and_evaluate_in_the_simulator_with_resume_and_merge() {
     let merged = dir.path().join("merged").display().to_string();
     let printed =
         ok(&["eval", "merge", "--inputs", &eval_str, &shards[0], &shards[1], &head_eval, "--out", &merged]);
-    assert!(printed.contains("eval merge: 5 episodes"), "{printed}");
+    assert!(printed.contains("eval merge: 6 episodes (all 6 the settings call for)"), "{printed}");
     assert!(printed.contains("| fixed-10-oracle |") && printed.contains("| selector |"), "{printed}");
 
     // The selector as a policy bundle, and the run moved to another path: each evaluates
@@ -254,6 +255,69 @@ fn decisions(eval: &Path) -> Vec<(String, u64, serde_json::Value, serde_json::Va
         .collect();
     rows.sort_by(|a, b| (&a.0, a.1).cmp(&(&b.0, b.1)));
     rows
+}
+
+/// The baseline that needs no model, on `cases` ideal cases, as shard `shard` into `out`.
+fn oracle_args<'a>(cases: &'a str, shard: &'a str, out: &'a str) -> Vec<&'a str> {
+    let at = ["--conditions", "ideal", "--cases", cases, "--shard", shard, "--out", out, "--workers", "1"];
+    [&["eval", "sim", "--baseline", "fixed-10-oracle"][..], &at[..]].concat()
+}
+
+#[test]
+fn one_writer_per_directory_and_merges_that_refuse_what_does_not_belong_together() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = |name: &str| dir.path().join(name).display().to_string();
+    let (a, b, all) = (path("a"), path("b"), path("all"));
+    ok(&oracle_args("2", "0/2", &a));
+    ok(&oracle_args("2", "1/2", &b));
+    let merge = |inputs: &[&str], extra: &[&str]| {
+        let args = [&["eval", "merge", "--out", &all, "--inputs"][..], inputs, extra].concat();
+        sparkvla(&args)
+    };
+    let refused = |out: std::process::Output, expected: &str| {
+        let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+        assert!(!out.status.success() && stderr.contains(expected), "{stderr}");
+        assert_eq!(stderr.trim_end().lines().count(), 1, "{stderr}");
+    };
+
+    // A missing shard: refused, or published marked partial.
+    refused(
+        merge(&[&a], &[]),
+        "1 of 2 episodes are missing from the inputs (first: fixed-10-oracle ideal case 1 rollout 0)",
+    );
+    assert!(!Path::new(&all).join("results.jsonl").exists());
+    let out = merge(&[&a], &["--allow-partial"]);
+    assert!(String::from_utf8_lossy(&out.stdout).contains("partial: 1 of 2 episodes"));
+    let report = std::fs::read_to_string(Path::new(&all).join("report.md")).unwrap();
+    assert!(report.contains("partial: 1 of 2 episodes"), "{report}");
+    let out = merge(&[&a, &b], &[]);
+    assert!(String::from_utf8_lossy(&out.stdout).contains("eval merge: 2 episodes (all 2"));
+
+    // Inputs run with other settings: refused, naming the key.
+    let other = dir.path().join("other");
+    copy_dir(Path::new(&b), &other);
+    let settings = other.join("eval-settings.json");
+    let text = std::fs::read_to_string(&settings).unwrap().replace("\"cases\": 2", "\"cases\": 3");
+    std::fs::write(&settings, text).unwrap();
+    refused(merge(&[&a, other.to_str().unwrap()], &[]), "different `cases` (2 against 3)");
+
+    // While another process holds `b` (here this test, standing for a running `eval sim`),
+    // a second evaluation into it is refused at once, naming the holder, and a merge reads
+    // only its complete lines and leaves its file as it is.
+    let held = OutputLock::directory(Path::new(&b)).unwrap();
+    refused(sparkvla(&oracle_args("2", "1/2", &b)), &format!("another process (pid {})", std::process::id()));
+    let results = Path::new(&b).join("results.jsonl");
+    let mut text = std::fs::read(&results).unwrap();
+    let cut = text.len();
+    text.extend_from_slice(&text[..40].to_vec());
+    std::fs::write(&results, &text).unwrap();
+    let out = merge(&[&a, &b], &[]);
+    assert!(String::from_utf8_lossy(&out.stdout).contains("eval merge: 2 episodes (all 2"), "{out:?}");
+    assert_eq!(std::fs::read(&results).unwrap(), text, "a merge never changes its inputs");
+    // Once the holder is gone the next evaluation takes over and cuts the unfinished line.
+    drop(held);
+    assert!(ok(&oracle_args("2", "1/2", &b)).contains("0 episodes run, 1 resumed"));
+    assert_eq!(std::fs::read(&results).unwrap().len(), cut);
 }
 
 #[test]

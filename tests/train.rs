@@ -166,6 +166,21 @@ fn configuration_mistakes_are_one_line_errors() {
         assert!(stderr.contains(expected), "{extra:?}: {stderr}");
     }
     assert!(!run.join("planner").exists());
+
+    // A run another process holds (this test, standing for a running trainer) is refused
+    // at once by a second trainer and by `--plot`, naming the holder.
+    let _held = sparkvla_data::lock::OutputLock::directory(&run).unwrap();
+    let run_set = format!("train.run_dir={}", run.display());
+    let holder = format!("another process (pid {})", std::process::id());
+    for args in [
+        vec!["train", "--config", "configs/mini.toml", "--set", &run_set],
+        vec!["train", "--plot", run.to_str().unwrap()],
+    ] {
+        let out = sparkvla(&args);
+        let stderr = String::from_utf8(out.stderr).unwrap();
+        assert!(!out.status.success() && stderr.contains(&holder), "{args:?}: {stderr}");
+        assert_eq!(stderr.trim_end().lines().count(), 1, "one line: {stderr}");
+    }
 }
 
 /// A dataset the `lerobot` package wrote itself (one camera as AV1 video, 64×48 frames,

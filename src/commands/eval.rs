@@ -5,6 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, bail};
 use clap::{Args, Subcommand};
+use sparkvla_data::lock::OutputLock;
 use sparkvla_model::device::DeviceKind;
 use sparkvla_train::checkpoint::{run_dir_of, step_name};
 use sparkvla_train::evaluate::{OfflineOptions, evaluate_offline};
@@ -83,7 +84,7 @@ fn offline(args: OfflineArgs) -> anyhow::Result<()> {
             run_dir_of(&report.checkpoint)?.join("eval").join(format!("offline-{}", step_name(report.step)))
         }
     };
-    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    let _lock = OutputLock::directory(&out)?;
     let write = |name: &str, text: String| {
         let path = out.join(name);
         std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))

@@ -87,6 +87,10 @@ pub struct MergeArgs {
     /// Chunk horizon for the prefix histograms.
     #[arg(long, default_value_t = DEFAULT_HORIZON)]
     horizon: usize,
+    /// Publish even when episodes the inputs' settings call for are missing; the report
+    /// says "partial: N of M episodes".
+    #[arg(long)]
+    allow_partial: bool,
 }
 
 fn parse_shard(text: &str) -> anyhow::Result<(usize, usize)> {
@@ -151,8 +155,16 @@ pub fn sim(args: SimArgs) -> anyhow::Result<()> {
 
 /// Runs `sparkvla eval merge`.
 pub fn merge(args: MergeArgs) -> anyhow::Result<()> {
-    let (results, report) = run::merge(&args.inputs, &args.out, args.horizon)?;
-    println!("{}", report.markdown());
-    println!("eval merge: {} episodes; report in {}", results.len(), args.out.join("report.md").display());
+    let merged = run::merge(&args.inputs, &args.out, args.horizon, args.allow_partial)?;
+    println!("{}", merged.report.markdown());
+    let coverage = match merged.report.partial {
+        Some(c) => format!("partial: {} of {} episodes", c.present, c.expected),
+        None => format!("all {} the settings call for", merged.expected),
+    };
+    println!(
+        "eval merge: {} episodes ({coverage}); report in {}",
+        merged.results.len(),
+        args.out.join("report.md").display()
+    );
     Ok(())
 }

@@ -4,6 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::Args;
+use sparkvla_data::lock::OutputLock;
 use sparkvla_model::bundle::POLICY_JSON;
 use sparkvla_model::device::DeviceKind;
 use sparkvla_train::export::export_policy;
@@ -26,6 +27,7 @@ pub struct ExportArgs {
 /// Runs `sparkvla export`.
 pub fn run(args: ExportArgs) -> anyhow::Result<()> {
     let device = DeviceKind::Flex.device()?;
+    let _lock = OutputLock::beside(&args.out)?;
     let source = export_policy(&args.checkpoint, &args.out, args.merged, &device)
         .with_context(|| format!("exporting {} to {}", args.checkpoint.display(), args.out.display()))?;
     println!(

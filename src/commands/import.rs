@@ -4,6 +4,7 @@ use crate::progress;
 use clap::{Args, Subcommand, ValueEnum};
 use sparkvla_data::import::annotations::{self, SidecarMode};
 use sparkvla_data::import::{McapImporter, McapMap, mcap_files};
+use sparkvla_data::lock::OutputLock;
 use sparkvla_data::video::VideoCodec;
 use sparkvla_data::{Dataset, EpisodeIndex, RecordKind};
 use std::path::PathBuf;
@@ -124,6 +125,8 @@ fn mcap(args: McapArgs) -> anyhow::Result<()> {
 }
 
 fn segments(args: SegmentsArgs) -> anyhow::Result<()> {
+    // The dataset's writer lock: no sidecar is written into a dataset being written.
+    let _lock = OutputLock::beside(&args.dataset)?;
     let dataset = Dataset::open(&args.dataset)?;
     let kind = match args.kind {
         Kind::Demo => RecordKind::Demo,

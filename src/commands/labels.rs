@@ -5,6 +5,7 @@ use anyhow::{Context, bail};
 use clap::{Args, Subcommand};
 use sparkvla_data::labels::store::LABELS_JSON;
 use sparkvla_data::labels::{LabelBuilder, LabelConfig, LabelSet, Skipped};
+use sparkvla_data::lock::OutputLock;
 use sparkvla_data::{Dataset, SampleId};
 use std::path::PathBuf;
 
@@ -66,6 +67,8 @@ fn build(args: BuildArgs) -> anyhow::Result<()> {
         Some(path) => LabelConfig::from_file(path)?,
         None => LabelConfig::default(),
     };
+    // Held through the build: a second build of the same labels is refused at once.
+    let _lock = OutputLock::beside(&args.out)?;
     if args.out.join(LABELS_JSON).exists() && !args.force {
         bail!("{}: labels already exist (use --force to replace them)", args.out.display());
     }

@@ -9,6 +9,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use anyhow::Context;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
+use sparkvla_data::lock::OutputLock;
 use sparkvla_train::metrics::{self, StepRecord};
 use sparkvla_train::{Monitor, Phase, RunConfig};
 
@@ -77,6 +78,9 @@ impl Monitor for Bar {
 /// Runs `sparkvla train`.
 pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     if let Some(run_dir) = &args.plot {
+        anyhow::ensure!(run_dir.is_dir(), "{}: no such run directory", run_dir.display());
+        // The plots are the trainer's files: redrawn only while no trainer holds the run.
+        let _lock = OutputLock::directory(run_dir)?;
         let mut drawn = 0;
         for phase in [Phase::Pretrain, Phase::Planner, Phase::Selector] {
             let dir = run_dir.join(phase.name());

@@ -66,6 +66,14 @@ pub enum DataError {
         #[source]
         source: std::io::Error,
     },
+    /// An output another process is writing (its lock is held).
+    #[error("{}: another process{} is writing here; wait for it to finish or choose another output", path.display(), holder.map_or(String::new(), |pid| format!(" (pid {pid})")))]
+    Locked {
+        /// The output.
+        path: PathBuf,
+        /// The holder's pid, when its lock file names it.
+        holder: Option<u32>,
+    },
     /// A JSON file that does not parse or does not match its schema.
     #[error("{}: {source}", path.display())]
     Json {

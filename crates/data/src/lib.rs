@@ -8,6 +8,7 @@
 //! - [`camera`]: decoded camera images and how a camera is stored (image or video).
 //! - [`synth`]: synthetic datasets and paper-scale metadata for tests and benchmarks.
 //! - [`import`]: MCAP / ROS 2 recordings and external subtask annotations.
+//! - [`lock`]: one writer per output directory (an advisory lock naming its holder).
 //! - [`video`]: camera frames stored as video (AV1 / H.264 / HEVC mp4), decoded by FFmpeg.
 
 pub mod camera;
@@ -19,6 +20,7 @@ pub mod keys;
 pub mod labels;
 pub mod lerobot;
 pub mod loader;
+pub mod lock;
 mod parquet_io;
 pub mod plot;
 pub mod proposals;

@@ -4,7 +4,7 @@ use sparkvla_data::labels::{LabelBuilder, LabelConfig, LabelSet};
 use sparkvla_data::lerobot::{DatasetSpec, DatasetWriter};
 use sparkvla_data::loader::decode_png;
 use sparkvla_data::synth::{self, SynthConfig, SynthKind};
-use sparkvla_data::{Dataset, EpisodeIndex, FrameIndex, RecordKind};
+use sparkvla_data::{DataError, Dataset, EpisodeIndex, FrameIndex, RecordKind};
 
 fn small() -> SynthConfig {
     SynthConfig { episodes: 6, image_size: 16, ..SynthConfig::default() }
@@ -142,6 +142,22 @@ fn the_writer_refuses_a_non_empty_folder() {
     let err = DatasetWriter::create(dir.path(), DatasetSpec::new(20, 2, 2, vec![])).unwrap_err();
     assert!(err.to_string().contains("not empty"), "{err}");
     assert!(dir.path().join("keep.txt").exists());
+}
+
+#[test]
+fn a_second_writer_of_one_dataset_is_refused_and_leaves_the_first_whole() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = small();
+    let root = dir.path().join("ds");
+    let mut first = DatasetWriter::create(&root, synth::spec(&config)).unwrap();
+    first.add_episode(&synth::episode(&config, 0).unwrap()).unwrap();
+    // Before the lock, the second writer removed the first's staging folder to start afresh.
+    let refused = DatasetWriter::create(&root, synth::spec(&config)).unwrap_err();
+    assert!(matches!(refused, DataError::Locked { .. }), "{refused}");
+    assert!(refused.to_string().contains("another process"), "{refused}");
+    first.add_episode(&synth::episode(&config, 1).unwrap()).unwrap();
+    let dataset = Dataset::open(&first.finish().unwrap()).unwrap();
+    assert_eq!(dataset.episodes().len(), 2);
 }
 
 #[test]

@@ -134,6 +134,18 @@ pub struct Report {
     pub prefix_counts: BTreeMap<String, BTreeMap<usize, u64>>,
     /// The splits the cases come from (`test` alone for held-out figures).
     pub splits: BTreeSet<Split>,
+    /// Set when a merge published fewer episodes than its settings call for.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub partial: Option<Coverage>,
+}
+
+/// How many of the episodes an evaluation's settings call for a report holds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub struct Coverage {
+    /// Episodes present.
+    pub present: usize,
+    /// Episodes the settings call for.
+    pub expected: usize,
 }
 
 impl Report {
@@ -163,6 +175,10 @@ impl Report {
     pub fn markdown(&self) -> String {
         let mut out = String::new();
         let w = &mut out;
+        if let Some(Coverage { present, expected }) = self.partial {
+            let _ =
+                writeln!(w, "**partial: {present} of {expected} episodes** (merged with --allow-partial)\n");
+        }
         let splits: Vec<&str> = self.splits.iter().map(|s| s.name()).collect();
         let _ = writeln!(
             w,

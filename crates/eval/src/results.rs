@@ -116,49 +116,40 @@ impl EpisodeResult {
     }
 }
 
-/// Reads the results in `path`. A last line cut off by an interruption (no newline, not
-/// JSON) is dropped and the file truncated to the complete lines; any other bad line is an
-/// error naming it.
+/// Reads the complete results in `path` without changing it: a last line without its
+/// newline (an interrupted write, or one an `eval sim` still running is making) is left
+/// out, whatever bytes it was cut after; any other bad line is an error naming it.
 pub fn read(path: &Path) -> Result<Vec<EpisodeResult>> {
+    Ok(read_complete(path)?.0)
+}
+
+/// The complete results of `path` and the bytes they take; none when there is no file.
+fn read_complete(path: &Path) -> Result<(Vec<EpisodeResult>, u64)> {
     let file = match File::open(path) {
         Ok(file) => file,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok((Vec::new(), 0)),
         Err(e) => return Err(EvalError::io(path, e)),
     };
     let mut results = Vec::new();
-    let mut good_bytes = 0u64;
+    let mut complete_bytes = 0u64;
     let mut reader = BufReader::new(file);
-    let mut line = String::new();
-    let mut number = 0;
-    loop {
+    let mut line = Vec::new();
+    for number in 1.. {
         line.clear();
-        let read = reader.read_line(&mut line).map_err(|e| EvalError::io(path, e))?;
-        if read == 0 {
+        let read = reader.read_until(b'\n', &mut line).map_err(|e| EvalError::io(path, e))?;
+        if read == 0 || !line.ends_with(b"\n") {
+            // The end, or a line cut by an interruption (possibly inside a character).
             break;
         }
-        number += 1;
-        let complete = line.ends_with('\n');
-        match serde_json::from_str::<EpisodeResult>(line.trim_end()) {
-            Ok(result) if complete => {
-                results.push(result);
-                good_bytes += read as u64;
-            }
-            Ok(_) | Err(_) if !complete => {
-                // Interrupted mid-write: keep what was whole.
-                let file = OpenOptions::new().write(true).open(path).map_err(|e| EvalError::io(path, e))?;
-                file.set_len(good_bytes).map_err(|e| EvalError::io(path, e))?;
-                break;
-            }
-            Err(e) => {
-                return Err(EvalError::Format {
-                    path: path.to_owned(),
-                    reason: format!("line {number}: {e}"),
-                });
-            }
-            Ok(_) => unreachable!("complete lines are handled above"),
-        }
+        let bad = |reason: String| EvalError::Format {
+            path: path.to_owned(),
+            reason: format!("line {number}: {reason}"),
+        };
+        let text = std::str::from_utf8(&line).map_err(|e| bad(e.to_string()))?;
+        results.push(serde_json::from_str(text.trim_end()).map_err(|e| bad(e.to_string()))?);
+        complete_bytes += read as u64;
     }
-    Ok(results)
+    Ok((results, complete_bytes))
 }
 
 /// Appends results to a file, one flushed line each.
@@ -169,11 +160,17 @@ pub struct ResultsWriter {
 }
 
 impl ResultsWriter {
-    /// Opens `path` for appending, creating it.
-    pub fn append(path: &Path) -> Result<Self> {
+    /// Opens `path` for appending, creating it. Only the process that holds the directory's
+    /// lock may: it first cuts a line an interrupted writer left unfinished, so its own
+    /// lines start on a line of their own. Returns the complete results already there.
+    pub fn resume(path: &Path) -> Result<(Vec<EpisodeResult>, Self)> {
+        let (results, complete_bytes) = read_complete(path)?;
         let file =
             OpenOptions::new().create(true).append(true).open(path).map_err(|e| EvalError::io(path, e))?;
-        Ok(Self { path: path.to_owned(), file })
+        if file.metadata().map_err(|e| EvalError::io(path, e))?.len() > complete_bytes {
+            file.set_len(complete_bytes).map_err(|e| EvalError::io(path, e))?;
+        }
+        Ok((results, Self { path: path.to_owned(), file }))
     }
 
     /// Writes one result.
@@ -185,9 +182,10 @@ impl ResultsWriter {
     }
 }
 
-/// Merges shard directories' results into `out/results.jsonl`: one result per policy and
-/// episode (a repeated one must be identical apart from timing). Returns the count.
-pub fn merge(inputs: &[PathBuf], out: &Path) -> Result<Vec<EpisodeResult>> {
+/// The results of several evaluation directories (shards, or policies), one per policy
+/// and episode, in key order: a repeated one must be identical apart from timing. Nothing
+/// is changed in the inputs, and a line a running shard has not finished is left out.
+pub fn gather(inputs: &[PathBuf]) -> Result<Vec<EpisodeResult>> {
     let mut merged: BTreeMap<(String, EpisodeKey), (PathBuf, EpisodeResult)> = BTreeMap::new();
     for dir in inputs {
         let path = dir.join(RESULTS);
@@ -220,6 +218,11 @@ pub fn merge(inputs: &[PathBuf], out: &Path) -> Result<Vec<EpisodeResult>> {
             merged.insert(key, (path.clone(), result));
         }
     }
+    Ok(merged.into_values().map(|(_, r)| r).collect())
+}
+
+/// Writes `results` as `out/results.jsonl`, whole: into a temporary file renamed into place.
+pub fn publish(results: &[EpisodeResult], out: &Path) -> Result<()> {
     std::fs::create_dir_all(out).map_err(|e| EvalError::io(out, e))?;
     let path = out.join(RESULTS);
     let temporary = out.join(format!("{RESULTS}.partial"));
@@ -230,13 +233,12 @@ pub fn merge(inputs: &[PathBuf], out: &Path) -> Result<Vec<EpisodeResult>> {
         Err(e) => return Err(EvalError::io(&temporary, e)),
     }
     {
-        let mut writer = ResultsWriter::append(&temporary)?;
-        for (_, result) in merged.values() {
+        let (_, mut writer) = ResultsWriter::resume(&temporary)?;
+        for result in results {
             writer.write(result)?;
         }
     }
-    std::fs::rename(&temporary, &path).map_err(|e| EvalError::io(&path, e))?;
-    Ok(merged.into_values().map(|(_, r)| r).collect())
+    std::fs::rename(&temporary, &path).map_err(|e| EvalError::io(&path, e))
 }
 
 #[cfg(test)]
@@ -248,22 +250,38 @@ mod tests {
         EpisodeResult::new(key, "selector".into(), &Condition::Ideal.task(Split::Test, case), 1)
     }
 
+    fn written(path: &Path, cases: &[usize]) {
+        let (_, mut writer) = ResultsWriter::resume(path).unwrap();
+        for &case in cases {
+            writer.write(&result(case)).unwrap();
+        }
+    }
+
     #[test]
-    fn a_line_cut_by_an_interruption_is_dropped_and_the_rest_kept() {
+    fn a_line_cut_by_an_interruption_is_left_out_by_readers_and_cut_by_the_next_writer() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join(RESULTS);
-        let mut writer = ResultsWriter::append(&path).unwrap();
-        writer.write(&result(0)).unwrap();
-        writer.write(&result(1)).unwrap();
-        drop(writer);
+        written(&path, &[0, 1]);
         let whole = std::fs::read(&path).unwrap();
-        let mut text = whole.clone();
-        text.extend_from_slice(br#"{"condition":"ideal","case":2"#);
-        std::fs::write(&path, &text).unwrap();
-        let read_back = read(&path).unwrap();
-        assert_eq!(read_back, vec![result(0), result(1)]);
-        assert_eq!(std::fs::read(&path).unwrap(), whole, "the cut line is removed before appending");
+        let line = serde_json::to_string(&result(2)).unwrap();
+        // Cut inside a character as well as between them: "é" is two bytes.
+        let cut_in_a_character = format!("{}\u{e9}", &line[..20]).into_bytes();
+        for cut in
+            [line.as_bytes()[..20].to_vec(), cut_in_a_character[..cut_in_a_character.len() - 1].to_vec()]
+        {
+            let mut text = whole.clone();
+            text.extend_from_slice(&cut);
+            std::fs::write(&path, &text).unwrap();
+            assert_eq!(read(&path).unwrap(), vec![result(0), result(1)]);
+            assert_eq!(std::fs::read(&path).unwrap(), text, "a reader never changes the file");
+            let (earlier, writer) = ResultsWriter::resume(&path).unwrap();
+            drop(writer);
+            assert_eq!(earlier, vec![result(0), result(1)]);
+            assert_eq!(std::fs::read(&path).unwrap(), whole, "the writer cuts the line before appending");
+        }
         std::fs::write(&path, b"not json\n").unwrap();
+        assert!(read(&path).unwrap_err().to_string().contains("line 1"));
+        std::fs::write(&path, b"\xff\n").unwrap();
         assert!(read(&path).unwrap_err().to_string().contains("line 1"));
     }
 
@@ -277,25 +295,24 @@ mod tests {
     }
 
     #[test]
-    fn shards_merge_and_conflicting_duplicates_are_refused() {
+    fn shards_gather_and_conflicting_duplicates_are_refused() {
         let dir = tempfile::tempdir().unwrap();
         let (a, b) = (dir.path().join("a"), dir.path().join("b"));
-        for (d, cases) in [(&a, vec![0, 2]), (&b, vec![1, 2])] {
+        for (d, cases) in [(&a, [0, 2]), (&b, [1, 2])] {
             std::fs::create_dir_all(d).unwrap();
-            let mut writer = ResultsWriter::append(&d.join(RESULTS)).unwrap();
-            for case in cases {
-                writer.write(&result(case)).unwrap();
-            }
+            written(&d.join(RESULTS), &cases);
         }
         // A stale temporary file of an interrupted merge is not published.
-        std::fs::create_dir_all(dir.path().join("all")).unwrap();
-        std::fs::write(dir.path().join("all").join(format!("{RESULTS}.partial")), b"{\"cut").unwrap();
-        let merged = merge(&[a.clone(), b.clone()], &dir.path().join("all")).unwrap();
-        assert_eq!(read(&dir.path().join("all").join(RESULTS)).unwrap(), merged);
+        let all = dir.path().join("all");
+        std::fs::create_dir_all(&all).unwrap();
+        std::fs::write(all.join(format!("{RESULTS}.partial")), b"{\"cut").unwrap();
+        let merged = gather(&[a.clone(), b.clone()]).unwrap();
+        publish(&merged, &all).unwrap();
+        assert_eq!(read(&all.join(RESULTS)).unwrap(), merged);
         assert_eq!(merged.iter().map(|r| r.key.case).collect::<Vec<_>>(), vec![0, 1, 2]);
         let mut changed = result(2);
         changed.success = true;
-        ResultsWriter::append(&b.join(RESULTS)).unwrap().write(&changed).unwrap();
-        assert!(merge(&[a, b], &dir.path().join("all")).unwrap_err().to_string().contains("disagree"));
+        ResultsWriter::resume(&b.join(RESULTS)).unwrap().1.write(&changed).unwrap();
+        assert!(gather(&[a, b]).unwrap_err().to_string().contains("disagree"));
     }
 }

@@ -6,14 +6,15 @@ use crate::condition::Condition;
 use crate::config::SuiteConfig;
 use crate::error::{EvalError, Result};
 use crate::policy::TrainedModels;
-use crate::report::{self, Report};
+use crate::report::{self, Coverage, Report};
 use crate::results::{self, EpisodeKey, EpisodeResult, RESULTS, ResultsWriter};
 use crate::sim::Sim;
 use crate::task::Split;
 use crate::workers;
 use burn::tensor::Device;
 use serde::{Deserialize, Serialize};
-use std::collections::HashSet;
+use sparkvla_data::lock::OutputLock;
+use std::collections::{BTreeMap, HashSet};
 use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::path::{Path, PathBuf};
 
@@ -134,7 +135,8 @@ pub fn evaluate(out: &Path, options: &SimOptions, progress: &dyn Fn(usize, usize
     let planner = if options.baseline.needs_checkpoint() { options.planner } else { PlannerChoice::Oracle };
     let name = Policy { baseline: options.baseline.clone(), planner, models: None, horizon }.name();
 
-    std::fs::create_dir_all(out).map_err(|e| EvalError::io(out, e))?;
+    // One evaluation per directory: a second is refused before it reads or writes anything.
+    let _lock = OutputLock::directory(out)?;
     let settings = Settings {
         policy: name.clone(),
         bundle: if options.remote.is_some() { None } else { options.policy.clone() },
@@ -149,7 +151,7 @@ pub fn evaluate(out: &Path, options: &SimOptions, progress: &dyn Fn(usize, usize
     check_settings(&out.join(SETTINGS), &settings)?;
 
     let results_path = out.join(RESULTS);
-    let earlier = results::read(&results_path)?;
+    let (earlier, mut writer) = ResultsWriter::resume(&results_path)?;
     let finished: HashSet<EpisodeKey> =
         earlier.iter().filter(|r| r.policy == name).map(|r| r.key.clone()).collect();
     let keys: Vec<EpisodeKey> = closed_loop::episode_keys(
@@ -164,7 +166,6 @@ pub fn evaluate(out: &Path, options: &SimOptions, progress: &dyn Fn(usize, usize
     let resumed = total - todo.len();
     progress(resumed, total);
 
-    let mut writer = ResultsWriter::append(&results_path)?;
     let mut done = resumed;
     let mut probe = probe;
     let init = std::sync::Mutex::new(&mut probe);
@@ -253,7 +254,16 @@ fn panic_text(panic: &Box<dyn std::any::Any + Send>) -> String {
 /// Writes `report.md`, `report.json`, one prefix histogram per policy and the timelines of
 /// the episodes that kept their softmax.
 pub fn write_report(out: &Path, results: &[EpisodeResult], horizon: usize) -> Result<Report> {
-    let report = Report::new(results);
+    write_report_with(out, results, horizon, None)
+}
+
+fn write_report_with(
+    out: &Path,
+    results: &[EpisodeResult],
+    horizon: usize,
+    partial: Option<Coverage>,
+) -> Result<Report> {
+    let report = Report { partial, ..Report::new(results) };
     let write = |name: &str, text: &str| {
         let path = out.join(name);
         std::fs::write(&path, text).map_err(|e| EvalError::io(&path, e))
@@ -290,10 +300,119 @@ pub fn write_report(out: &Path, results: &[EpisodeResult], horizon: usize) -> Re
     Ok(report)
 }
 
-/// `eval merge`: the results of several directories (shards, or policies) in one, with
-/// its report.
-pub fn merge(inputs: &[PathBuf], out: &Path, horizon: usize) -> Result<(Vec<EpisodeResult>, Report)> {
-    let results = results::merge(inputs, out)?;
-    let report = write_report(out, &results, horizon)?;
-    Ok((results, report))
+/// What `eval merge` published.
+#[derive(Debug)]
+pub struct Merged {
+    /// One result per policy and episode.
+    pub results: Vec<EpisodeResult>,
+    /// Their report.
+    pub report: Report,
+    /// Episodes the inputs' settings call for.
+    pub expected: usize,
+}
+
+/// `eval merge`: the results of several directories (shards, or policies) in one, with its
+/// report. The inputs must have been run on the same episodes with the same suite settings
+/// (and, per policy, the same policy); every episode their settings call for must be
+/// there, unless `allow_partial`, which marks the report with its coverage. The inputs are
+/// only read: a shard still running keeps its file, and its unfinished line is left out.
+pub fn merge(inputs: &[PathBuf], out: &Path, horizon: usize, allow_partial: bool) -> Result<Merged> {
+    let mut settings = Vec::new();
+    for dir in inputs {
+        let path = dir.join(SETTINGS);
+        let text = std::fs::read_to_string(&path).map_err(|e| EvalError::io(&path, e))?;
+        let read: Settings = serde_json::from_str(&text)
+            .map_err(|e| EvalError::Format { path: path.clone(), reason: e.to_string() })?;
+        settings.push((path, read));
+    }
+    check_mergeable(&settings)?;
+    let results = results::gather(inputs)?;
+    let present: HashSet<(&str, &EpisodeKey)> = results.iter().map(|r| (r.policy.as_str(), &r.key)).collect();
+    let mut expected = 0;
+    let mut missing = Vec::new();
+    let mut policies = HashSet::new();
+    for (_, s) in &settings {
+        if !policies.insert(s.policy.as_str()) {
+            continue;
+        }
+        for key in closed_loop::episode_keys(&s.conditions, s.split, s.cases, s.rollouts, (0, 1)) {
+            expected += 1;
+            if !present.contains(&(s.policy.as_str(), &key)) {
+                missing.push((s.policy.clone(), key));
+            }
+        }
+    }
+    if let Some((policy, key)) = missing.first()
+        && !allow_partial
+    {
+        return Err(EvalError::Invalid(format!(
+            "{} of {expected} episodes are missing from the inputs (first: {policy} {} case {} rollout {}); merge every shard, or pass --allow-partial to publish a report marked partial",
+            missing.len(),
+            key.condition.name(),
+            key.case,
+            key.rollout
+        )));
+    }
+    let _lock = OutputLock::directory(out)?;
+    results::publish(&results, out)?;
+    let partial = (!missing.is_empty()).then_some(Coverage { present: expected - missing.len(), expected });
+    let report = write_report_with(out, &results, horizon, partial)?;
+    Ok(Merged { results, report, expected })
+}
+
+/// Refuses settings that do not belong in one table, naming the first key that differs:
+/// every input must cover the same episodes under the same suite settings, and the shards
+/// of one policy must have run the same policy.
+fn check_mergeable(settings: &[(PathBuf, Settings)]) -> Result<()> {
+    let Some((first_path, first)) = settings.first() else {
+        return Err(EvalError::Invalid("no inputs to merge".into()));
+    };
+    let flat = |s: &Settings| {
+        let mut keys = BTreeMap::new();
+        flatten("", &serde_json::to_value(s).expect("settings serialise"), &mut keys);
+        keys
+    };
+    // Between policies only the episodes and the suite must agree; between the shards of
+    // one policy everything but the shard (a server's address is where, not what).
+    let across_policies = |key: &str| !["policy", "bundle", "remote", "shard"].contains(&key);
+    let within_a_policy = |key: &str| !["remote", "shard"].contains(&key);
+    for (path, other) in &settings[1..] {
+        let (reference, reference_path) = match settings.iter().find(|(_, s)| s.policy == other.policy) {
+            Some((p, s)) if p != path => (s, p),
+            _ => (first, first_path),
+        };
+        let same_policy = reference.policy == other.policy;
+        let (a, b) = (flat(reference), flat(other));
+        let differing = a
+            .keys()
+            .chain(b.keys())
+            .filter(|k| if same_policy { within_a_policy(k) } else { across_policies(k) })
+            .find(|k| a.get(*k) != b.get(*k));
+        if let Some(key) = differing {
+            let show = |v: Option<&serde_json::Value>| v.map_or("absent".into(), |v| v.to_string());
+            return Err(EvalError::Invalid(format!(
+                "{} and {} were run with different `{key}` ({} against {}); merge evaluations of the same episodes and suite settings",
+                reference_path.display(),
+                path.display(),
+                show(a.get(key)),
+                show(b.get(key))
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// `value`'s leaves by dotted path (`suite.confirm_window`); arrays are leaves.
+fn flatten(prefix: &str, value: &serde_json::Value, out: &mut BTreeMap<String, serde_json::Value>) {
+    match value {
+        serde_json::Value::Object(map) => {
+            for (k, v) in map {
+                let key = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+                flatten(&key, v, out);
+            }
+        }
+        leaf => {
+            out.insert(prefix.to_owned(), leaf.clone());
+        }
+    }
 }

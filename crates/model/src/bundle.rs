@@ -181,6 +181,13 @@ fn staged(out: &Path, fill: impl FnOnce(&Path) -> Result<(), ModelError>) -> Res
     let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "policy".into());
     let parent = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     std::fs::create_dir_all(parent).map_err(|e| ModelError::io(parent, e))?;
+    let empty = std::fs::read_dir(out).is_ok_and(|mut entries| entries.next().is_none());
+    if out.exists() && !(PolicyBundle::is_bundle(out) || empty) {
+        return Err(ModelError::Bundle {
+            path: out.to_owned(),
+            message: "exists and is not a policy bundle; refusing to replace it".into(),
+        });
+    }
     let staging = parent.join(format!(".{name}.partial"));
     if staging.exists() {
         std::fs::remove_dir_all(&staging).map_err(|e| ModelError::io(&staging, e))?;

@@ -179,4 +179,14 @@ fn unknown_versions_missing_files_and_wrong_shapes_are_refused_naming_the_file()
     std::fs::write(widths.join(POLICY_JSON), json.replace("\"horizon\": 50", "\"horizon\": 10")).unwrap();
     let message = error(&widths);
     assert!(message.contains("policy.json") && message.contains("`horizon` is 10"), "{message}");
+
+    // A bundle replaces only a bundle: a folder of other files is kept as it was.
+    let foreign = root.path().join("notes");
+    std::fs::create_dir_all(&foreign).unwrap();
+    std::fs::write(foreign.join("keep.txt"), "mine").unwrap();
+    let message = bundle::copy_bundle(&dir, &foreign).unwrap_err().to_string();
+    assert!(message.contains("not a policy bundle; refusing to replace it"), "{message}");
+    assert_eq!(std::fs::read_to_string(foreign.join("keep.txt")).unwrap(), "mine");
+    bundle::copy_bundle(&dir, &widths).unwrap();
+    assert!(PolicyBundle::load(&widths, &device).is_ok(), "an earlier bundle is replaced");
 }

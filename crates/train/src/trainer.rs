@@ -21,6 +21,7 @@ use burn::tensor::distributed::{DistributedConfig, DistributedContext, ReduceOpe
 use burn::tensor::{Device, Tensor};
 use serde::Serialize;
 use sparkvla_data::loader::{ChunkSource, DecisionLoader, DecisionSample};
+use sparkvla_data::lock::OutputLock;
 use sparkvla_data::sampler::{MixedSampler, SamplerConfig};
 use sparkvla_data::stats::{NORM_STATS, NormStats};
 use sparkvla_model::tokenizer::CommandTokenizer;
@@ -90,6 +91,8 @@ impl RunSummary {
 
 /// Starts a fresh run: refuses a run directory that already holds one.
 pub fn train(config: &RunConfig, monitor: &dyn Monitor, stop: &AtomicBool) -> Result<RunSummary> {
+    // One trainer per run directory, held until the run returns.
+    let _lock = OutputLock::directory(&config.train.run_dir)?;
     let saved = config.train.run_dir.join(CONFIG);
     if saved.exists() {
         return Err(TrainError::config(
@@ -120,6 +123,7 @@ pub fn resume(
     if !saved.is_file() {
         return Err(TrainError::config(run_dir, "holds no run to resume (no config.toml)"));
     }
+    let _lock = OutputLock::directory(run_dir)?;
     let mut config = RunConfig::load(&saved, overrides)?;
     config.train.run_dir = run_dir.to_owned();
     run(&config, !overrides.is_empty(), monitor, stop)

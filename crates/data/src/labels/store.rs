@@ -6,7 +6,7 @@ use super::build::{BuildReport, SkippedRecord};
 use super::config::LabelConfig;
 use super::table::LabelTable;
 use crate::error::{DataError, Origin, Result};
-use crate::files::write_json;
+use crate::files::{publish, write_json};
 use crate::lerobot::{CodebaseVersion, Dataset};
 use crate::parquet_io::{WriteOptions, read_parquet, write_parquet};
 use crate::record::RecordKind;
@@ -155,9 +155,14 @@ impl LabelSet {
         Self { manifest, table }
     }
 
-    /// Writes `labels.parquet` and `labels.json` into `dir`.
+    /// Writes `labels.parquet` and `labels.json` as folder `dir`, published whole (written
+    /// into `dir.partial` and renamed), replacing an earlier label set there.
     pub fn write(&self, dir: &Path) -> Result<()> {
-        std::fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
+        let earlier = |dir: &Path| dir.join(LABELS_JSON).is_file();
+        publish(dir, earlier, |staging| self.write_files(staging))
+    }
+
+    fn write_files(&self, dir: &Path) -> Result<()> {
         let path = dir.join(LABELS_PARQUET);
         let t = &self.table;
         let columns: Vec<ArrayRef> = vec![

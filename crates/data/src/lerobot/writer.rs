@@ -13,6 +13,7 @@ use crate::error::{DataError, Origin, Result};
 use crate::files::write_json;
 use crate::ids::{EpisodeIndex, FrameIndex, SegmentIndex};
 use crate::keys;
+use crate::lock::OutputLock;
 use crate::parquet_io::{WriteOptions, write_parquet, writer_properties};
 use crate::proposals::{Proposal, write_proposals};
 use crate::record::{RecordKind, Segment};
@@ -180,6 +181,8 @@ pub struct DatasetWriter {
     /// Per camera in spec order: its open mp4, for cameras stored as video.
     videos: Vec<Option<OpenVideo>>,
     finished: bool,
+    /// Held from `create` until the writer is dropped, after its staging folder is gone.
+    _lock: OutputLock,
 }
 
 impl Drop for DatasetWriter {
@@ -207,6 +210,8 @@ impl DatasetWriter {
     /// Starts a dataset at `root`, which must not exist or be empty.
     pub fn create(root: impl AsRef<Path>, spec: DatasetSpec) -> Result<Self> {
         let root = root.as_ref().to_path_buf();
+        // Before anything is looked at or removed: another writer's staging folder is its own.
+        let lock = OutputLock::beside(&root)?;
         if root.exists() && std::fs::read_dir(&root).map_err(|e| DataError::io(&root, e))?.next().is_some() {
             return Err(DataError::invalid(
                 Origin::file(&root),
@@ -252,6 +257,7 @@ impl DatasetWriter {
             videos: std::iter::repeat_with(|| None).take(spec.cameras.len()).collect(),
             spec,
             finished: false,
+            _lock: lock,
         })
     }
 
