@@ -142,6 +142,15 @@ fn sigint_checkpoints_and_resume_then_offline_evaluation_finish_the_run() {
     assert_eq!(from_run["metrics"], metrics["metrics"]);
     assert_eq!(from_run["loss"], metrics["loss"]);
     assert!(from_run["policy"].is_null() && !metrics["policy"].is_null());
+
+    // The run moved to another path resumes there: its selector names its own planner
+    // relative to the run.
+    let moved_run = dir.path().join("moved-run");
+    std::fs::rename(&run, &moved_run).unwrap();
+    let target = format!("train.selector.steps={}", stopped + 3);
+    let out = ok(&["train", "--resume", moved_run.to_str().unwrap(), "--set", &target]);
+    assert!(out.contains("run finished"), "{out}");
+    assert_eq!(last_step(&moved_run.join("selector")), stopped + 3);
 }
 
 #[test]

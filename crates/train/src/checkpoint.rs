@@ -40,8 +40,30 @@ pub struct TrainerState {
     pub seed: u64,
     /// Samples consumed so far.
     pub samples: u64,
-    /// For the selector: the planner weights it was built on.
+    /// For the selector: the planner checkpoint it was built on, relative to the run when
+    /// it is the run's own (read it with [`TrainerState::planner`]).
     pub planner_weights: Option<PathBuf>,
+}
+
+impl TrainerState {
+    /// The planner checkpoint this selector state was built on, `checkpoint` being where the
+    /// state was read: a planner of the same run is recorded relative to the run, so a run
+    /// moved or copied elsewhere still names its own planner.
+    pub fn planner(&self, checkpoint: &Path) -> Result<Option<PathBuf>> {
+        match &self.planner_weights {
+            Some(planner) if planner.is_relative() => Ok(Some(run_dir_of(checkpoint)?.join(planner))),
+            other => Ok(other.clone()),
+        }
+    }
+}
+
+/// How a selector checkpoint of the run in `run` records the (canonical) planner checkpoint
+/// `planner`: relative to the run where it lies inside it, absolute otherwise.
+pub fn planner_record(run: &Path, planner: &Path) -> PathBuf {
+    std::fs::canonicalize(run)
+        .ok()
+        .and_then(|run| planner.strip_prefix(run).ok().map(Path::to_owned))
+        .unwrap_or_else(|| planner.to_owned())
 }
 
 /// The checkpoints directory of a phase directory.

@@ -141,7 +141,7 @@ impl Scored {
     fn from_run(dir: PathBuf, state: &TrainerState, device: &Device) -> Result<Self> {
         let run = checkpoint::run_dir_of(&dir)?;
         let config = RunConfig::load(&run.join(CONFIG), &[])?;
-        let planner_dir = state.planner_weights.clone().ok_or_else(|| {
+        let planner_dir = state.planner(&dir)?.ok_or_else(|| {
             TrainError::checkpoint(&dir, "names no planner (trainer.json: planner_weights)")
         })?;
         let planner_source = PlannerSource::resolve(&planner_dir)?;

@@ -164,7 +164,6 @@ pub fn export_policy(path: &Path, out: &Path, merged: bool, device: &Device) -> 
 /// The planner checkpoint a selector checkpoint was trained on.
 fn planned_on(dir: &Path, state: &TrainerState) -> Result<PathBuf> {
     state
-        .planner_weights
-        .clone()
+        .planner(dir)?
         .ok_or_else(|| TrainError::checkpoint(dir, "names no planner (trainer.json: planner_weights)"))
 }

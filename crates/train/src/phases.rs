@@ -325,8 +325,9 @@ impl<'a> SelectorPhaseModel<'a> {
         // A resumed selector keeps the planner it was built on: its frozen backbone and
         // anchors must not change under it (e.g. after the planner phase was extended).
         if let Some(last) = checkpoint::last(&context.dir)?
-            && let Some(built_on) = checkpoint::read_state(&last)?.planner_weights
-            && built_on != planner_source.checkpoint
+            && let Some(built_on) = checkpoint::read_state(&last)?.planner(&last)?
+            && std::fs::canonicalize(&built_on).unwrap_or_else(|_| built_on.clone())
+                != planner_source.checkpoint
         {
             return Err(TrainError::checkpoint(
                 &last,
@@ -641,7 +642,8 @@ impl PhaseModel for SelectorPhaseModel<'_> {
     }
 
     fn annotate(&self, state: &mut TrainerState) {
-        state.planner_weights = Some(self.planner.checkpoint.clone());
+        state.planner_weights =
+            Some(checkpoint::planner_record(&self.config.train.run_dir, &self.planner.checkpoint));
     }
 
     fn describe(&self, model: &Selector) -> String {
