@@ -320,6 +320,118 @@ fn one_writer_per_directory_and_merges_that_refuse_what_does_not_belong_together
     assert_eq!(std::fs::read(&results).unwrap().len(), cut);
 }
 
+/// A results file's episodes without their timings, sorted.
+fn outcomes(dir: &Path) -> Vec<String> {
+    let text = std::fs::read_to_string(dir.join("results.jsonl")).unwrap();
+    let mut rows: Vec<String> = text
+        .lines()
+        .map(|line| {
+            let mut value: serde_json::Value = serde_json::from_str(line).unwrap();
+            value.as_object_mut().unwrap().remove("decision_seconds");
+            value.to_string()
+        })
+        .collect();
+    rows.sort();
+    rows
+}
+
+#[test]
+fn a_slurm_array_of_shards_and_its_merge_give_the_table_of_one_process() {
+    let dir = tempfile::tempdir().unwrap();
+    let eval_args = "--baseline fixed-10-oracle --conditions ideal,mix --cases 2";
+    let single = dir.path().join("single");
+    let args: Vec<&str> = eval_args.split(' ').collect();
+    ok(&[&["eval", "sim"][..], &args, &["--out", single.to_str().unwrap()]].concat());
+
+    // The array's tasks as parallel processes, with the variables Slurm sets.
+    let out = dir.path().join("array");
+    let script = |name: &str, vars: &[(&str, String)]| {
+        let mut command = std::process::Command::new("bash");
+        command.arg(format!("scripts/slurm/{name}")).env("SPARKVLA_BIN", env!("CARGO_BIN_EXE_sparkvla"));
+        command.env("OUT", &out).env("SLURM_CPUS_PER_TASK", "1");
+        for (key, value) in vars {
+            command.env(key, value);
+        }
+        command.stdout(std::process::Stdio::null()).stderr(std::process::Stdio::piped());
+        command
+    };
+    let tasks: Vec<_> = (0..3)
+        .map(|i| {
+            script(
+                "eval-array.sbatch",
+                &[
+                    ("EVAL_ARGS", eval_args.into()),
+                    ("SLURM_ARRAY_TASK_ID", i.to_string()),
+                    ("SLURM_ARRAY_TASK_COUNT", "3".into()),
+                ],
+            )
+            .spawn()
+            .unwrap()
+        })
+        .collect();
+    for task in tasks {
+        let done = task.wait_with_output().unwrap();
+        assert!(done.status.success(), "{}", String::from_utf8_lossy(&done.stderr));
+    }
+    let merged = script("eval-merge.sbatch", &[("SHARDS", "3".into())]).output().unwrap();
+    assert!(merged.status.success(), "{}", String::from_utf8_lossy(&merged.stderr));
+    assert_eq!(outcomes(&out.join("merged")), outcomes(&single));
+    let table = |dir: &Path| -> Vec<String> {
+        let report = std::fs::read_to_string(dir.join("report.md")).unwrap();
+        report.lines().filter(|l| l.starts_with("| fixed-10-oracle |")).map(String::from).collect()
+    };
+    assert!(!table(&single).is_empty());
+    assert_eq!(table(&out.join("merged")), table(&single));
+
+    // A task numbered outside 0..n is refused, naming the numbering.
+    let wrong = script(
+        "eval-array.sbatch",
+        &[
+            ("EVAL_ARGS", eval_args.into()),
+            ("SLURM_ARRAY_TASK_ID", "3".into()),
+            ("SLURM_ARRAY_TASK_COUNT", "3".into()),
+        ],
+    )
+    .output()
+    .unwrap();
+    assert!(!wrong.status.success());
+    assert!(String::from_utf8_lossy(&wrong.stderr).contains("--array=0-2"));
+
+    // The submission wires the merge to the array: an `sbatch` that records what it is given.
+    let bin = dir.path().join("bin");
+    std::fs::create_dir_all(&bin).unwrap();
+    let log = dir.path().join("sbatch.log");
+    std::fs::write(
+        bin.join("sbatch"),
+        format!("#!/usr/bin/env bash\necho \"$* SHARDS=$SHARDS EVAL_ARGS=$EVAL_ARGS\" >> {}\necho $((4000 + $(wc -l < {})))\n", log.display(), log.display()),
+    )
+    .unwrap();
+    std::process::Command::new("chmod").args(["+x", bin.join("sbatch").to_str().unwrap()]).status().unwrap();
+    let path = format!("{}:{}", bin.display(), std::env::var("PATH").unwrap());
+    let submitted = std::process::Command::new("bash")
+        .args([
+            "scripts/slurm/submit-eval.sh",
+            "4",
+            "runs/eval/x",
+            "--policy",
+            "runs/policy",
+            "--cases",
+            "10",
+        ])
+        .env("PATH", path)
+        .output()
+        .unwrap();
+    assert!(submitted.status.success(), "{}", String::from_utf8_lossy(&submitted.stderr));
+    let calls = std::fs::read_to_string(&log).unwrap();
+    let calls: Vec<&str> = calls.lines().collect();
+    assert!(calls[0].contains("--array=0-3") && calls[0].contains("eval-array.sbatch"), "{calls:?}");
+    assert!(calls[0].contains("SHARDS=4 EVAL_ARGS=--policy runs/policy --cases 10"), "{calls:?}");
+    assert!(
+        calls[1].contains("--dependency=afterok:4001") && calls[1].contains("eval-merge.sbatch"),
+        "{calls:?}"
+    );
+}
+
 #[test]
 fn simulator_mistakes_are_one_line_errors() {
     let dir = tempfile::tempdir().unwrap();
