@@ -318,6 +318,34 @@ fn one_writer_per_directory_and_merges_that_refuse_what_does_not_belong_together
     drop(held);
     assert!(ok(&oracle_args("2", "1/2", &b)).contains("0 episodes run, 1 resumed"));
     assert_eq!(std::fs::read(&results).unwrap().len(), cut);
+
+    // Two real evaluations: while the first runs, the second is refused naming its pid, and
+    // a merge reads the running one's complete lines without touching its file.
+    let (long, long_str) = (dir.path().join("long"), path("long"));
+    let mut first = std::process::Command::new(env!("CARGO_BIN_EXE_sparkvla"))
+        .args(oracle_args("40", "0/1", &long_str))
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let long_results = long.join("results.jsonl");
+    let began = std::time::Instant::now();
+    while std::fs::read(&long_results).map_or(true, |r| r.is_empty()) {
+        assert!(began.elapsed().as_secs() < 120, "the first evaluation never wrote a result");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    refused(sparkvla(&oracle_args("40", "0/1", &long_str)), &format!("another process (pid {})", first.id()));
+    let before = std::fs::read(&long_results).unwrap();
+    let out = merge(&[&long_str], &["--allow-partial"]);
+    let after = std::fs::read(&long_results).unwrap();
+    let still_running = first.try_wait().unwrap().is_none();
+    first.kill().unwrap();
+    first.wait().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(after.starts_with(&before), "the running shard's file was changed");
+    let merged = std::fs::read_to_string(Path::new(&all).join("results.jsonl")).unwrap();
+    assert!(merged.lines().count() >= before.iter().filter(|&&b| b == b'\n').count());
+    assert!(still_running, "the first evaluation finished before the merge; give it more cases");
 }
 
 /// A results file's episodes without their timings, sorted.
