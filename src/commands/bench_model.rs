@@ -287,6 +287,55 @@ pub fn selector(args: SelectorBench) -> anyhow::Result<()> {
     println!(
         "one decision (batch 1, anchor cached): median {median:.2} ms, p90 {p90:.2} ms — target ≤ 20 ms"
     );
+
+    // Two clients of a policy server: one batch-2 pass for both (batching across
+    // connections) against a batch-1 pass per client on its own thread and model copy (what
+    // `sparkvla serve --workers 2` does).
+    let (images, state, commands, pool, actions, valid) = input(2, 30, &plain);
+    let anchor = inference.anchor(pool, &[2, 1]);
+    let batched_input = || SelectorInput {
+        images: images.clone(),
+        state: state.clone(),
+        commands: commands.clone(),
+        anchor: anchor.clone(),
+        actions: actions.clone(),
+        valid: valid.clone(),
+        environment: None,
+    };
+    let _ = inference.forward(batched_input()).scores.into_data();
+    let start = Instant::now();
+    for _ in 0..args.decisions {
+        let _ = inference.forward(batched_input()).scores.into_data();
+    }
+    let batched = 2.0 * args.decisions as f64 / start.elapsed().as_secs_f64();
+    let copies = [inference.clone(), inference.clone()];
+    let start = Instant::now();
+    std::thread::scope(|scope| {
+        for model in &copies {
+            let plain = plain.clone();
+            scope.spawn(move || {
+                let (images, state, commands, pool, actions, valid) = input(1, 40, &plain);
+                let anchor = model.anchor(pool, &[2]);
+                for _ in 0..args.decisions {
+                    let input = SelectorInput {
+                        images: images.clone(),
+                        state: state.clone(),
+                        commands: commands.clone(),
+                        anchor: anchor.clone(),
+                        actions: actions.clone(),
+                        valid: valid.clone(),
+                        environment: None,
+                    };
+                    let _ = model.forward(input).scores.into_data();
+                }
+            });
+        }
+    });
+    let threaded = 2.0 * args.decisions as f64 / start.elapsed().as_secs_f64();
+    println!(
+        "two clients: one batch-2 pass {batched:.1} decisions/s, a batch-1 pass each on two threads {threaded:.1} decisions/s ({:.2}× from batching across connections)",
+        batched / threaded
+    );
     Ok(())
 }
 
