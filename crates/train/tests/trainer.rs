@@ -225,10 +225,10 @@ fn a_lora_planner_phase_saves_its_adapters_and_feeds_the_selector_phase() {
         .collect();
     assert!(names.iter().any(|n| n.contains(".lora.")), "no adapters saved: {names:?}");
     let selector = checkpoint::last(&run.join("selector")).unwrap().unwrap();
-    assert_eq!(
-        checkpoint::read_state(&selector).unwrap().planner_weights.as_deref(),
-        Some(planner.as_path())
-    );
+    // The run's own planner is recorded relative to the run, so the run can move.
+    let state = checkpoint::read_state(&selector).unwrap();
+    assert!(state.planner_weights.as_deref().is_some_and(std::path::Path::is_relative), "{state:?}");
+    assert_eq!(state.planner(&selector).unwrap(), Some(planner));
 }
 
 /// f32 values of a safetensors file by name.
