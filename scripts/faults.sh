@@ -18,7 +18,7 @@ RANDOM=${FAULTS_SEED:-1}
 work=$(mktemp -d)
 mounts=()
 cleanup() {
-  for m in "${mounts[@]}"; do umount "$m" 2> /dev/null || true; done
+  for m in ${mounts[@]+"${mounts[@]}"}; do umount "$m" 2> /dev/null || true; done
   rm -rf "$work"
 }
 trap cleanup EXIT
@@ -26,17 +26,19 @@ rows=()
 lost_total=0
 
 # Runs "$@" in the background, kills it with signal $1 after a random fraction of $2 seconds,
-# waits for it. Its output goes to $work/last.log.
+# waits for it. Its output goes to $work/last.log, its exit status to $last_status.
+last_status=0
 kill_at_random() {
   local signal=$1 span=$2
   shift 2
-  local delay
-  delay=$(awk -v r="$RANDOM" -v s="$span" 'BEGIN { printf "%.3f", s * r / 32768 }')
+  # Drawn here: $RANDOM inside a command substitution is a subshell's, reseeded each time.
+  local draw=$RANDOM delay
+  delay=$(awk -v r="$draw" -v s="$span" 'BEGIN { printf "%.3f", s * r / 32768 }')
   "$@" > "$work/last.log" 2>&1 &
   local pid=$!
   sleep "$delay"
   kill "-$signal" "$pid" 2> /dev/null || true
-  wait "$pid" 2> /dev/null || true
+  if wait "$pid" 2> /dev/null; then last_status=0; else last_status=$?; fi
 }
 
 # Seconds "$@" takes uninterrupted (its output is discarded).
@@ -123,9 +125,10 @@ for signal in KILL TERM; do
     run="$work/train-$signal-$i"
     kill_at_random "$signal" "$span" "${train_command[@]}" --set "train.run_dir=$run"
     clean=yes
-    # A SIGTERM must stop the run cleanly: exit 0 with a checkpoint (or the run finished).
-    if [[ $signal == TERM ]] && ! grep -q -e "stopped on request" -e "run finished" "$work/last.log"; then
-      grep -q "interrupt" "$work/last.log" && clean=no
+    # A SIGTERM must stop the run cleanly: exit 0 with a checkpoint (or the run finished),
+    # unless it came before the process had started at all (nothing printed yet).
+    if [[ $signal == TERM && $last_status -ne 0 ]] && [[ $last_status -ne 143 || -s $work/last.log ]]; then
+      clean=no
     fi
     if train_finish "$run" > /dev/null 2>&1 && [[ $clean == yes && $(weights "$run") == "$reference" ]]; then
       survived=$((survived + 1))

@@ -103,6 +103,11 @@ fn labels_build_is_deterministic_and_does_not_overwrite() {
     let err = fails(&["labels", "build", "--dataset", &data, "--out", &first]);
     assert!(err.contains("--force"), "{err}");
     ok(&["labels", "build", "--dataset", &data, "--out", &first, "--force"]);
+    // --force replaces a label set, never the other files of a folder it sits in.
+    std::fs::write(Path::new(&first).join("notes.txt"), "mine").unwrap();
+    let err = fails(&["labels", "build", "--dataset", &data, "--out", &first, "--force"]);
+    assert!(err.contains("refusing to replace it"), "{err}");
+    assert_eq!(std::fs::read_to_string(Path::new(&first).join("notes.txt")).unwrap(), "mine");
 }
 
 #[test]

@@ -292,6 +292,16 @@ fn one_writer_per_directory_and_merges_that_refuse_what_does_not_belong_together
     assert!(report.contains("partial: 1 of 2 episodes"), "{report}");
     let out = merge(&[&a, &b], &[]);
     assert!(String::from_utf8_lossy(&out.stdout).contains("eval merge: 2 episodes (all 2"));
+    // A merged folder merges again; a shard folder that never started counts as missing.
+    let again = path("again");
+    let out = sparkvla(&["eval", "merge", "--out", &again, "--inputs", &all]);
+    assert!(String::from_utf8_lossy(&out.stdout).contains("eval merge: 2 episodes (all 2"), "{out:?}");
+    let never = path("never-started");
+    refused(merge(&[&a, &never], &[]), "holds no eval-settings.json");
+    let out = merge(&[&a, &never], &["--allow-partial"]);
+    assert!(String::from_utf8_lossy(&out.stdout).contains("partial: 1 of 2 episodes"), "{out:?}");
+    let out = merge(&[&a, &b], &[]);
+    assert!(out.status.success());
 
     // Inputs run with other settings: refused, naming the key.
     let other = dir.path().join("other");

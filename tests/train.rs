@@ -53,6 +53,8 @@ fn sigint_checkpoints_and_resume_then_offline_evaluation_finish_the_run() {
         "train.selector.steps=100000".into(),
         "train.checkpoint_every=100000".into(),
         "train.validate_every=0".into(),
+        // Not the default, so a bundle that lost it would score with another loss.
+        "train.selector.lambda_stop=2".into(),
     ]);
     let args = train_mini_args(&sets);
     let mut child = Command::new(env!("CARGO_BIN_EXE_sparkvla"))
@@ -94,6 +96,7 @@ fn sigint_checkpoints_and_resume_then_offline_evaluation_finish_the_run() {
     let report = run.join(format!("eval/offline-step-{:07}", stopped + 2));
     let metrics: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(report.join("metrics.json")).unwrap()).unwrap();
+    assert_eq!(metrics["scoring"]["lambda_stop"], 2.0);
     let accuracy = metrics["metrics"]["stop_accuracy"].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&accuracy));
     let histogram: u64 =
@@ -109,7 +112,7 @@ fn sigint_checkpoints_and_resume_then_offline_evaluation_finish_the_run() {
     let refused = sparkvla(&["eval", "offline", "--policy", &moved_str, "--labels", &validation]);
     let stderr = String::from_utf8(refused.stderr).unwrap();
     assert!(!refused.status.success() && stderr.trim_end().lines().count() == 1, "{stderr}");
-    assert!(stderr.contains("--policy needs --out"), "{stderr}");
+    assert!(stderr.contains("a policy bundle needs --out"), "{stderr}");
     let bundled = dir.path().join("offline-bundle");
     let bundled_str = bundled.display().to_string();
     let args = ["eval", "offline", "--policy", &moved_str, "--labels", &validation, "--batch", "16"];
@@ -174,11 +177,12 @@ fn configuration_mistakes_are_one_line_errors() {
         assert_eq!(stderr.trim_end().lines().count(), 1, "one line: {stderr}");
         assert!(stderr.contains(expected), "{extra:?}: {stderr}");
     }
-    assert!(!run.join("planner").exists());
+    assert!(!run.exists(), "a refused configuration leaves no run folder");
 
     // A run another process holds (this test, standing for a running trainer) is refused
     // at once by a second trainer and by `--plot`, naming the holder.
-    let _held = sparkvla_data::lock::OutputLock::directory(&run).unwrap();
+    std::fs::create_dir_all(&run).unwrap();
+    let _held = sparkvla_data::lock::OutputLock::beside(&run).unwrap();
     let run_set = format!("train.run_dir={}", run.display());
     let holder = format!("another process (pid {})", std::process::id());
     for args in [

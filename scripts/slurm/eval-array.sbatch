@@ -25,5 +25,5 @@ if ((shard >= shards)); then
   exit 2
 fi
 read -r -a eval_args <<< "${EVAL_ARGS:-}"
-exec "${SPARKVLA_BIN:-sparkvla}" eval sim "${eval_args[@]}" --shard "$shard/$shards" \
+exec "${SPARKVLA_BIN:-sparkvla}" eval sim ${eval_args[@]+"${eval_args[@]}"} --shard "$shard/$shards" \
   --workers "${SLURM_CPUS_PER_TASK:-1}" --out "$OUT/shard-$shard-of-$shards"

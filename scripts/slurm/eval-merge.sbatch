@@ -20,4 +20,4 @@ for ((shard = 0; shard < SHARDS; shard++)); do
   inputs+=("$OUT/shard-$shard-of-$SHARDS")
 done
 read -r -a merge_args <<< "${MERGE_ARGS:-}"
-exec "${SPARKVLA_BIN:-sparkvla}" eval merge --inputs "${inputs[@]}" --out "$OUT/merged" "${merge_args[@]}"
+exec "${SPARKVLA_BIN:-sparkvla}" eval merge --inputs "${inputs[@]}" --out "$OUT/merged" ${merge_args[@]+"${merge_args[@]}"}

@@ -18,7 +18,7 @@ export SHARDS=$1 OUT=$2
 shift 2
 export EVAL_ARGS="$*"
 read -r -a sbatch_args <<< "${SBATCH_ARGS:-}"
-array=$(sbatch --parsable --export=ALL "${sbatch_args[@]}" --array="0-$((SHARDS - 1))" "$here/eval-array.sbatch")
+array=$(sbatch --parsable --export=ALL ${sbatch_args[@]+"${sbatch_args[@]}"} --array="0-$((SHARDS - 1))" "$here/eval-array.sbatch")
 array=${array%%;*}
-merge=$(sbatch --parsable --export=ALL "${sbatch_args[@]}" --dependency="afterok:$array" "$here/eval-merge.sbatch")
+merge=$(sbatch --parsable --export=ALL ${sbatch_args[@]+"${sbatch_args[@]}"} --dependency="afterok:$array" "$here/eval-merge.sbatch")
 echo "submitted the array $array ($SHARDS shards into $OUT) and its merge ${merge%%;*} (into $OUT/merged)"

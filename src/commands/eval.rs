@@ -6,8 +6,10 @@ use std::path::PathBuf;
 use anyhow::{Context, bail};
 use clap::{Args, Subcommand};
 use sparkvla_data::lock::OutputLock;
+use sparkvla_model::bundle::PolicyBundle;
 use sparkvla_model::device::DeviceKind;
-use sparkvla_train::checkpoint::{run_dir_of, step_name};
+use sparkvla_train::Phase;
+use sparkvla_train::checkpoint::{resolve_state, run_dir_of, step_name};
 use sparkvla_train::evaluate::{OfflineOptions, evaluate_offline};
 
 use crate::progress;
@@ -61,15 +63,26 @@ pub fn run(command: EvalCommand) -> anyhow::Result<()> {
 }
 
 fn offline(args: OfflineArgs) -> anyhow::Result<()> {
-    let source = match (&args.policy, &args.checkpoint, &args.out) {
-        (Some(_), _, None) => bail!("--policy needs --out DIR: a policy bundle is never written into"),
-        (Some(policy), _, _) => policy,
-        (None, Some(checkpoint), _) => checkpoint,
-        (None, None, _) => unreachable!("clap requires one of them"),
+    let source = match (&args.policy, &args.checkpoint) {
+        (Some(policy), _) => policy,
+        (None, Some(checkpoint)) => checkpoint,
+        (None, None) => unreachable!("clap requires one of them"),
     };
     if args.batch == 0 {
         bail!("--batch must be at least 1");
     }
+    // The output is known and held before the scoring starts.
+    let out = match &args.out {
+        Some(out) => out.clone(),
+        None if PolicyBundle::is_bundle(source) => {
+            bail!("a policy bundle needs --out DIR: nothing is written into a bundle")
+        }
+        None => {
+            let (dir, state) = resolve_state(source, Phase::Selector)?;
+            run_dir_of(&dir)?.join("eval").join(format!("offline-{}", step_name(state.step)))
+        }
+    };
+    let _lock = OutputLock::directory(&out)?;
     let device = args.device.device()?;
     let bar = progress::bar(0, "scoring", "samples");
     let options = OfflineOptions { batch: args.batch, episode_cache: args.episode_cache };
@@ -78,13 +91,6 @@ fn offline(args: OfflineArgs) -> anyhow::Result<()> {
         bar.inc(n as u64);
     })?;
     bar.finish_and_clear();
-    let out = match args.out {
-        Some(out) => out,
-        None => {
-            run_dir_of(&report.checkpoint)?.join("eval").join(format!("offline-{}", step_name(report.step)))
-        }
-    };
-    let _lock = OutputLock::directory(&out)?;
     let write = |name: &str, text: String| {
         let path = out.join(name);
         std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))

@@ -80,7 +80,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     if let Some(run_dir) = &args.plot {
         anyhow::ensure!(run_dir.is_dir(), "{}: no such run directory", run_dir.display());
         // The plots are the trainer's files: redrawn only while no trainer holds the run.
-        let _lock = OutputLock::directory(run_dir)?;
+        let _lock = OutputLock::beside(run_dir)?;
         let mut drawn = 0;
         for phase in [Phase::Pretrain, Phase::Planner, Phase::Selector] {
             let dir = run_dir.join(phase.name());

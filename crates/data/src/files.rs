@@ -27,6 +27,11 @@ pub(crate) fn publish(
         ));
     }
     let (staging, old) = (sibling(".partial"), sibling(".old"));
+    // A writer killed between its two renames left the earlier output aside: put it back
+    // before anything is cleared, so a failure of this writer still leaves it in place.
+    if !out.exists() && old.exists() {
+        std::fs::rename(&old, out).map_err(|e| DataError::io(out, e))?;
+    }
     for stale in [&staging, &old] {
         if stale.exists() {
             std::fs::remove_dir_all(stale).map_err(|e| DataError::io(stale, e))?;
@@ -78,4 +83,51 @@ fn collect(dir: &Path, keep: &dyn Fn(&Path) -> bool, out: &mut Vec<PathBuf>) -> 
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn labels_like(dir: &Path) -> bool {
+        dir.join("labels.json").is_file()
+    }
+
+    fn fill_with(text: &'static str) -> impl FnOnce(&Path) -> Result<()> {
+        move |dir: &Path| std::fs::write(dir.join("labels.json"), text).map_err(|e| DataError::io(dir, e))
+    }
+
+    #[test]
+    fn a_folder_is_published_whole_or_not_at_all_and_replaces_only_its_own_kind() {
+        let root = tempfile::tempdir().unwrap();
+        let out = root.path().join("labels");
+        // A writer that fails midway leaves neither the output nor its staging folder.
+        let failed = publish(&out, labels_like, |dir| {
+            std::fs::write(dir.join("labels.parquet"), "half").unwrap();
+            Err(DataError::invalid(Origin::file(dir), "killed"))
+        });
+        assert!(failed.is_err());
+        assert!(!out.exists() && !root.path().join("labels.partial").exists());
+        // What an interrupted writer left in the staging folder is not published.
+        std::fs::create_dir_all(root.path().join("labels.partial")).unwrap();
+        std::fs::write(root.path().join("labels.partial/stale"), "x").unwrap();
+        publish(&out, labels_like, fill_with("first")).unwrap();
+        assert_eq!(std::fs::read_to_string(out.join("labels.json")).unwrap(), "first");
+        assert!(!out.join("stale").exists());
+        // A writer killed between its renames: the earlier output comes back, and survives a
+        // writer that then fails.
+        std::fs::rename(&out, root.path().join("labels.old")).unwrap();
+        assert!(publish(&out, labels_like, |dir| Err(DataError::invalid(Origin::file(dir), "x"))).is_err());
+        assert_eq!(std::fs::read_to_string(out.join("labels.json")).unwrap(), "first");
+        // An earlier output is replaced; a folder of other files is refused and kept.
+        publish(&out, labels_like, fill_with("second")).unwrap();
+        assert_eq!(std::fs::read_to_string(out.join("labels.json")).unwrap(), "second");
+        assert!(!root.path().join("labels.old").exists());
+        let foreign = root.path().join("notes");
+        std::fs::create_dir_all(&foreign).unwrap();
+        std::fs::write(foreign.join("keep.txt"), "mine").unwrap();
+        let refused = publish(&foreign, labels_like, fill_with("x")).unwrap_err();
+        assert!(refused.to_string().contains("refusing to replace it"), "{refused}");
+        assert_eq!(std::fs::read_to_string(foreign.join("keep.txt")).unwrap(), "mine");
+    }
 }

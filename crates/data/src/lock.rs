@@ -38,10 +38,15 @@ impl OutputLock {
     /// Locks `output`, which is published by renaming a staging sibling into place, through
     /// `.NAME.lock` beside it (its parent folder is created).
     pub fn beside(output: &Path) -> Result<Self> {
-        let name = output.file_name().map(|n| n.to_string_lossy().into_owned()).ok_or_else(|| {
+        // `.` or `..` name their folder only once resolved.
+        let resolved = match output.file_name() {
+            Some(_) => output.to_owned(),
+            None => std::fs::canonicalize(output).map_err(|e| DataError::io(output, e))?,
+        };
+        let name = resolved.file_name().map(|n| n.to_string_lossy().into_owned()).ok_or_else(|| {
             DataError::io(output, std::io::Error::new(std::io::ErrorKind::InvalidInput, "names no folder"))
         })?;
-        let parent = output.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+        let parent = resolved.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
         std::fs::create_dir_all(parent).map_err(|e| DataError::io(parent, e))?;
         Self::take(&parent.join(format!(".{name}.lock")), output)
     }
@@ -75,6 +80,15 @@ impl OutputLock {
                 // The holder may be between truncating and writing its pid: then none is named.
                 let _ = file.read_to_string(&mut text);
                 Err(DataError::Locked { path: output.to_owned(), holder: text.trim().parse().ok() })
+            }
+            // File systems without `flock` (Lustre mounted without it, some FUSE mounts):
+            // writing goes on unguarded rather than not at all.
+            Err(TryLockError::Error(e)) if e.kind() == std::io::ErrorKind::Unsupported => {
+                tracing::warn!(
+                    "{}: the file system takes no locks; a second writer would not be refused",
+                    lock.display()
+                );
+                Ok(Self { output: output.to_owned(), _file: file })
             }
             Err(TryLockError::Error(e)) => Err(DataError::io(lock, e)),
         }
@@ -113,8 +127,12 @@ mod tests {
         assert!(dir.path().join(".labels.lock").is_file());
         assert!(!labels.exists(), "the output itself is left to its writer");
         assert!(matches!(OutputLock::beside(&labels), Err(DataError::Locked { .. })));
-        // Another output in the same folder is another lock.
+        // Another output in the same folder is another lock; `.` is the folder it names.
         OutputLock::beside(&dir.path().join("labels-val")).unwrap();
+        std::fs::create_dir_all(dir.path().join("a/b")).unwrap();
+        let _parent = OutputLock::beside(&dir.path().join("a/b/..")).unwrap();
+        assert!(dir.path().join(".a.lock").is_file());
+        assert!(matches!(OutputLock::beside(&dir.path().join("a")), Err(DataError::Locked { .. })));
         drop(held);
         OutputLock::beside(&labels).unwrap();
     }

@@ -188,13 +188,8 @@ impl ResultsWriter {
 pub fn gather(inputs: &[PathBuf]) -> Result<Vec<EpisodeResult>> {
     let mut merged: BTreeMap<(String, EpisodeKey), (PathBuf, EpisodeResult)> = BTreeMap::new();
     for dir in inputs {
+        // A folder without a results file yet (a shard that started no episode) adds none.
         let path = dir.join(RESULTS);
-        if !path.exists() {
-            return Err(EvalError::io(
-                &path,
-                std::io::Error::new(std::io::ErrorKind::NotFound, "no results"),
-            ));
-        }
         for result in read(&path)? {
             let key = (result.policy.clone(), result.key.clone());
             if let Some((first, earlier)) = merged.get(&key) {

@@ -20,6 +20,8 @@ use std::path::{Path, PathBuf};
 
 /// The settings file an evaluation directory keeps, checked again on resume.
 pub const SETTINGS: &str = "eval-settings.json";
+/// The settings of a merged directory: one per policy it holds.
+pub const MERGED_SETTINGS: &str = "merged-settings.json";
 /// Image side and chunk horizon of policies without a model (the mini preset's).
 pub const DEFAULT_IMAGE_SIZE: u32 = 64;
 /// Chunk horizon of policies without a model.
@@ -318,15 +320,36 @@ pub struct Merged {
 /// only read: a shard still running keeps its file, and its unfinished line is left out.
 pub fn merge(inputs: &[PathBuf], out: &Path, horizon: usize, allow_partial: bool) -> Result<Merged> {
     let mut settings = Vec::new();
+    let mut present = Vec::new();
     for dir in inputs {
-        let path = dir.join(SETTINGS);
-        let text = std::fs::read_to_string(&path).map_err(|e| EvalError::io(&path, e))?;
-        let read: Settings = serde_json::from_str(&text)
-            .map_err(|e| EvalError::Format { path: path.clone(), reason: e.to_string() })?;
-        settings.push((path, read));
+        let read = |path: &Path| -> Result<String> {
+            std::fs::read_to_string(path).map_err(|e| EvalError::io(path, e))
+        };
+        let format = |path: &Path, e: serde_json::Error| EvalError::Format {
+            path: path.to_owned(),
+            reason: e.to_string(),
+        };
+        let (single, merged) = (dir.join(SETTINGS), dir.join(MERGED_SETTINGS));
+        if single.is_file() {
+            let s: Settings = serde_json::from_str(&read(&single)?).map_err(|e| format(&single, e))?;
+            settings.push((single, s));
+        } else if merged.is_file() {
+            let list: Vec<Settings> =
+                serde_json::from_str(&read(&merged)?).map_err(|e| format(&merged, e))?;
+            settings.extend(list.into_iter().map(|s| (merged.clone(), s)));
+        } else if allow_partial && !dir.join(RESULTS).exists() {
+            // A shard that never started: its episodes are counted missing below.
+            continue;
+        } else {
+            return Err(EvalError::Invalid(format!(
+                "{} holds no {SETTINGS}: not an `eval sim` or `eval merge` folder, or a shard that never started (--allow-partial merges without it)",
+                dir.display()
+            )));
+        }
+        present.push(dir.clone());
     }
     check_mergeable(&settings)?;
-    let results = results::gather(inputs)?;
+    let results = results::gather(&present)?;
     let present: HashSet<(&str, &EpisodeKey)> = results.iter().map(|r| (r.policy.as_str(), &r.key)).collect();
     let mut expected = 0;
     let mut missing = Vec::new();
@@ -355,6 +378,17 @@ pub fn merge(inputs: &[PathBuf], out: &Path, horizon: usize, allow_partial: bool
     }
     let _lock = OutputLock::directory(out)?;
     results::publish(&results, out)?;
+    // The merged folder's settings, one per policy over all its episodes, so it can be
+    // merged again (with other policies, or other merges).
+    let mut merged_settings: Vec<Settings> = Vec::new();
+    for (_, s) in &settings {
+        if !merged_settings.iter().any(|m| m.policy == s.policy) {
+            merged_settings.push(Settings { shard: (0, 1), ..s.clone() });
+        }
+    }
+    let path = out.join(MERGED_SETTINGS);
+    let text = serde_json::to_string_pretty(&merged_settings).expect("settings serialise");
+    std::fs::write(&path, text).map_err(|e| EvalError::io(&path, e))?;
     let partial = (!missing.is_empty()).then_some(Coverage { present: expected - missing.len(), expected });
     let report = write_report_with(out, &results, horizon, partial)?;
     Ok(Merged { results, report, expected })

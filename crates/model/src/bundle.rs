@@ -88,13 +88,13 @@ pub struct PolicyManifest {
     /// What the selector's scores were trained for.
     pub objective: SelectorObjective,
     /// The stop term's weight `λ_stop` in the loss it trained on: what an offline
-    /// evaluation reports the loss with (1 in bundles that predate the field).
-    #[serde(default = "unit_weight")]
-    pub lambda_stop: f64,
+    /// evaluation reports the loss with (absent from bundles that predate the field).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lambda_stop: Option<f64>,
     /// The chunks it was scored on in training, recorded or the executor's proposals: what
-    /// an offline evaluation scores it on (`recorded` in bundles that predate the field).
-    #[serde(default)]
-    pub chunk: ChunkSource,
+    /// an offline evaluation scores it on (absent from bundles that predate the field).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub chunk: Option<ChunkSource>,
     /// Camera feature keys in the order the model takes them.
     pub cameras: Vec<String>,
     /// Side of the square images the vision tower takes.
@@ -117,10 +117,6 @@ pub struct PolicyManifest {
     pub source_checkpoint: String,
     /// That checkpoint's optimizer step.
     pub step: u64,
-}
-
-fn unit_weight() -> f64 {
-    1.0
 }
 
 /// What a bundle is made of, for [`write_bundle`].
@@ -181,26 +177,40 @@ fn staged(out: &Path, fill: impl FnOnce(&Path) -> Result<(), ModelError>) -> Res
     let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "policy".into());
     let parent = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     std::fs::create_dir_all(parent).map_err(|e| ModelError::io(parent, e))?;
-    let empty = std::fs::read_dir(out).is_ok_and(|mut entries| entries.next().is_none());
-    if out.exists() && !(PolicyBundle::is_bundle(out) || empty) {
+    let (staging, old) = (parent.join(format!(".{name}.partial")), parent.join(format!(".{name}.old")));
+    // A writer killed between its two renames left the earlier bundle aside: put it back.
+    if !out.exists() && old.exists() {
+        std::fs::rename(&old, out).map_err(|e| ModelError::io(out, e))?;
+    }
+    // Only a bundle (its files and nothing else) or an empty folder is replaced.
+    let replaceable = std::fs::read_dir(out)
+        .is_ok_and(|entries| entries.flatten().all(|e| FILES.contains(&&*e.file_name().to_string_lossy())));
+    if out.exists() && !replaceable {
         return Err(ModelError::Bundle {
             path: out.to_owned(),
             message: "exists and is not a policy bundle; refusing to replace it".into(),
         });
     }
-    let staging = parent.join(format!(".{name}.partial"));
-    if staging.exists() {
-        std::fs::remove_dir_all(&staging).map_err(|e| ModelError::io(&staging, e))?;
+    for stale in [&staging, &old] {
+        if stale.exists() {
+            std::fs::remove_dir_all(stale).map_err(|e| ModelError::io(stale, e))?;
+        }
     }
     std::fs::create_dir(&staging).map_err(|e| ModelError::io(&staging, e))?;
     if let Err(error) = fill(&staging) {
         let _ = std::fs::remove_dir_all(&staging);
         return Err(error);
     }
+    // The earlier bundle goes aside and is removed last, so a whole one is always at `out`
+    // or beside it.
     if out.exists() {
-        std::fs::remove_dir_all(out).map_err(|e| ModelError::io(out, e))?;
+        std::fs::rename(out, &old).map_err(|e| ModelError::io(out, e))?;
     }
-    std::fs::rename(&staging, out).map_err(|e| ModelError::io(out, e))
+    std::fs::rename(&staging, out).map_err(|e| ModelError::io(out, e))?;
+    if old.exists() {
+        std::fs::remove_dir_all(&old).map_err(|e| ModelError::io(&old, e))?;
+    }
+    Ok(())
 }
 
 fn fill(dir: &Path, contents: &BundleContents<'_>) -> Result<(), ModelError> {

@@ -31,8 +31,8 @@ fn manifest(preset: &ModelPreset, selector_weights: SelectorWeights) -> PolicyMa
         format_version: FORMAT_VERSION,
         preset: preset.name.clone(),
         objective: SelectorObjective::Unified,
-        lambda_stop: 1.0,
-        chunk: ChunkSource::Recorded,
+        lambda_stop: Some(1.0),
+        chunk: Some(ChunkSource::Recorded),
         cameras: vec!["observation.images.agentview".into(), "observation.images.wrist".into()],
         image_size: preset.vision.image_size,
         horizon: preset.horizon,
@@ -189,4 +189,7 @@ fn unknown_versions_missing_files_and_wrong_shapes_are_refused_naming_the_file()
     assert_eq!(std::fs::read_to_string(foreign.join("keep.txt")).unwrap(), "mine");
     bundle::copy_bundle(&dir, &widths).unwrap();
     assert!(PolicyBundle::load(&widths, &device).is_ok(), "an earlier bundle is replaced");
+    std::fs::write(widths.join("notes.txt"), "mine").unwrap();
+    assert!(bundle::copy_bundle(&dir, &widths).is_err(), "a bundle with other files beside it is kept");
+    assert!(widths.join("notes.txt").is_file());
 }

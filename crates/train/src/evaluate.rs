@@ -36,6 +36,8 @@ pub struct OfflineReport {
     pub policy: Option<PathBuf>,
     /// The labels scored.
     pub labels: PathBuf,
+    /// How they were scored (objective, λ_stop, chunk).
+    pub scoring: SelectorScoring,
     /// The metrics.
     pub metrics: OfflineMetrics,
     /// Mean loss on the labels.
@@ -50,11 +52,14 @@ impl OfflineReport {
     /// The report as Markdown.
     pub fn markdown(&self) -> String {
         format!(
-            "# Offline evaluation\n\n{}checkpoint `{}` (step {}), labels `{}`, annotated boundaries (Δ = 0)\n\n{}| loss | {:.4} |\n\n## Diagnostics\n\n{}\n## Planner\n\n{}",
+            "# Offline evaluation\n\n{}checkpoint `{}` (step {}), labels `{}`, annotated boundaries (Δ = 0); objective `{}`, λ_stop {}, `{}` chunks\n\n{}| loss | {:.4} |\n\n## Diagnostics\n\n{}\n## Planner\n\n{}",
             self.policy.as_ref().map_or(String::new(), |p| format!("policy `{}` of ", p.display())),
             self.checkpoint.display(),
             self.step,
             self.labels.display(),
+            config_name(&self.scoring.objective),
+            self.scoring.lambda_stop,
+            config_name(&self.scoring.chunk),
             self.metrics.markdown(),
             self.loss,
             self.diagnostics.markdown(),
@@ -72,6 +77,11 @@ impl OfflineReport {
             counts,
         }
     }
+}
+
+/// A configuration value as its TOML spelling (`stop-head`, `recorded`).
+fn config_name<T: Serialize>(value: &T) -> String {
+    serde_json::to_value(value).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default()
 }
 
 /// How `eval offline` reads the labels.
@@ -104,7 +114,8 @@ impl Scored {
         }
         let (dir, state) = checkpoint::resolve_state(source, Phase::Selector)?;
         let inside = dir.join(POLICY_DIR);
-        if PolicyBundle::is_bundle(&inside) {
+        // A bundle older than the loss fields is scored from its run, which has them.
+        if PolicyBundle::is_bundle(&inside) && PolicyBundle::read_manifest(&inside)?.lambda_stop.is_some() {
             return Self::from_bundle(&inside, Some(dir), episode_cache, device);
         }
         // The privileged probe, and checkpoints written before they carried a bundle.
@@ -119,10 +130,12 @@ impl Scored {
     ) -> Result<Self> {
         let bundle = PolicyBundle::load(dir, device)?;
         let manifest = &bundle.manifest;
+        // A bundle older than the loss fields, on its own: the defaults of a run
+        // configuration, which the report states.
         let scoring = SelectorScoring {
             objective: manifest.objective,
-            lambda_stop: manifest.lambda_stop,
-            chunk: manifest.chunk,
+            lambda_stop: manifest.lambda_stop.unwrap_or(1.0),
+            chunk: manifest.chunk.unwrap_or_default(),
             episode_cache,
         };
         Ok(Self {
@@ -200,6 +213,7 @@ pub fn evaluate_offline(
         step: scored.step,
         policy: scored.policy,
         labels: labels.to_owned(),
+        scoring: scored.scoring,
         metrics,
         loss,
         diagnostics,

@@ -432,7 +432,7 @@ pub fn selector_scores(
 
 /// How a selector's samples are scored and its loss computed: from a run's configuration
 /// in training, from a policy bundle's manifest in an offline evaluation.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
 pub struct SelectorScoring {
     /// What the scores are trained for.
     pub objective: SelectorObjective,

@@ -91,8 +91,9 @@ impl RunSummary {
 
 /// Starts a fresh run: refuses a run directory that already holds one.
 pub fn train(config: &RunConfig, monitor: &dyn Monitor, stop: &AtomicBool) -> Result<RunSummary> {
-    // One trainer per run directory, held until the run returns.
-    let _lock = OutputLock::directory(&config.train.run_dir)?;
+    // One trainer per run directory, held until the run returns; beside the run, so a
+    // configuration refused by the checks below leaves no folder behind.
+    let _lock = OutputLock::beside(&config.train.run_dir)?;
     let saved = config.train.run_dir.join(CONFIG);
     if saved.exists() {
         return Err(TrainError::config(
@@ -123,7 +124,7 @@ pub fn resume(
     if !saved.is_file() {
         return Err(TrainError::config(run_dir, "holds no run to resume (no config.toml)"));
     }
-    let _lock = OutputLock::directory(run_dir)?;
+    let _lock = OutputLock::beside(run_dir)?;
     let mut config = RunConfig::load(&saved, overrides)?;
     config.train.run_dir = run_dir.to_owned();
     run(&config, !overrides.is_empty(), monitor, stop)

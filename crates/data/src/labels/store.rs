@@ -158,7 +158,16 @@ impl LabelSet {
     /// Writes `labels.parquet` and `labels.json` as folder `dir`, published whole (written
     /// into `dir.partial` and renamed), replacing an earlier label set there.
     pub fn write(&self, dir: &Path) -> Result<()> {
-        let earlier = |dir: &Path| dir.join(LABELS_JSON).is_file();
+        // Only a folder of label files is replaced: labels kept beside other files are
+        // refused rather than taken with them.
+        let earlier = |dir: &Path| {
+            dir.join(LABELS_JSON).is_file()
+                && std::fs::read_dir(dir).is_ok_and(|entries| {
+                    entries
+                        .flatten()
+                        .all(|e| [LABELS_JSON, LABELS_PARQUET].contains(&&*e.file_name().to_string_lossy()))
+                })
+        };
         publish(dir, earlier, |staging| self.write_files(staging))
     }
 
