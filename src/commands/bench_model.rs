@@ -204,17 +204,18 @@ pub fn selector(args: SelectorBench) -> anyhow::Result<()> {
     let (b, h) = (args.batch, config.horizon());
     let d = config.context.backbone.hidden_size;
     let image = config.vision.image_size;
+    // A batch of `b` decisions and the planner states their anchors are pooled from.
     let input = |b: usize, seed: u64, device: &Device| {
         let commands: Vec<Vec<u32>> =
             (0..b).map(|i| (0..4 + i % 3).map(|t| 4 + t as u32).collect()).collect();
-        (
-            uniform([b, config.cameras, 3, image, image], seed, device),
-            uniform([b, config.context.state_dim], seed + 1, device),
-            Commands::from_ids(&commands, 0, device),
-            uniform([b, 3, d], seed + 2, device),
-            uniform([b, h, config.scorer.action_dim], seed + 3, device),
-            validity(b, h, device),
-        )
+        let decisions = Decisions {
+            images: uniform([b, config.cameras, 3, image, image], seed, device),
+            state: uniform([b, config.context.state_dim], seed + 1, device),
+            commands: Commands::from_ids(&commands, 0, device),
+            actions: uniform([b, h, config.scorer.action_dim], seed + 3, device),
+            valid: validity(b, h, device),
+        };
+        (decisions, uniform([b, 3, d], seed + 2, device))
     };
     println!(
         "selector ({} preset): {} parameters ({} trainable), {} cameras of {image}², K {}, ℓ_m {}, device {}, {} threads",
@@ -227,20 +228,11 @@ pub fn selector(args: SelectorBench) -> anyhow::Result<()> {
         args.device,
         rayon::current_num_threads()
     );
-    let (images, state, commands, pool, actions, valid) = input(b, 10, &device);
+    let (decisions, pool) = input(b, 10, &device);
     let lengths: Vec<usize> = (0..b).map(|i| 1 + i % 3).collect();
     let mut step = || -> anyhow::Result<()> {
         let anchor = model.anchor(pool.clone(), &lengths);
-        let input = SelectorInput {
-            images: images.clone(),
-            state: state.clone(),
-            commands: commands.clone(),
-            anchor,
-            actions: actions.clone(),
-            valid: valid.clone(),
-            environment: None,
-        };
-        let loss = model.forward(input).scores.square().mean();
+        let loss = model.forward(decisions.input(&anchor)).scores.square().mean();
         let grads = GradientsParams::from_grads(loss.backward(), &model);
         model = optimizer.step(1e-4, model.clone(), grads);
         device.sync().context("device sync")?;
@@ -258,20 +250,11 @@ pub fn selector(args: SelectorBench) -> anyhow::Result<()> {
     // pass and the scorer, with the subtask's anchor already cached.
     let inference = model.valid();
     let plain = inference.devices().into_iter().next().unwrap_or_else(|| device.clone());
-    let (images, state, commands, pool, actions, valid) = input(1, 20, &plain);
+    let (decisions, pool) = input(1, 20, &plain);
     let anchor = inference.anchor(pool, &[2]);
     let decide = || -> anyhow::Result<()> {
-        let input = SelectorInput {
-            images: images.clone(),
-            state: state.clone(),
-            commands: commands.clone(),
-            anchor: anchor.clone(),
-            actions: actions.clone(),
-            valid: valid.clone(),
-            environment: None,
-        };
-        let scores = inference.forward(input).scores;
-        let _ = sparkvla_model::decide_batch(&scores, &valid);
+        let scores = inference.forward(decisions.input(&anchor)).scores;
+        let _ = sparkvla_model::decide_batch(&scores, &decisions.valid);
         Ok(())
     };
     decide()?;
@@ -291,21 +274,12 @@ pub fn selector(args: SelectorBench) -> anyhow::Result<()> {
     // Two clients of a policy server: one batch-2 pass for both (batching across
     // connections) against a batch-1 pass per client on its own thread and model copy (what
     // `sparkvla serve --workers 2` does).
-    let (images, state, commands, pool, actions, valid) = input(2, 30, &plain);
+    let (decisions, pool) = input(2, 30, &plain);
     let anchor = inference.anchor(pool, &[2, 1]);
-    let batched_input = || SelectorInput {
-        images: images.clone(),
-        state: state.clone(),
-        commands: commands.clone(),
-        anchor: anchor.clone(),
-        actions: actions.clone(),
-        valid: valid.clone(),
-        environment: None,
-    };
-    let _ = inference.forward(batched_input()).scores.into_data();
+    let _ = inference.forward(decisions.input(&anchor)).scores.into_data();
     let start = Instant::now();
     for _ in 0..args.decisions {
-        let _ = inference.forward(batched_input()).scores.into_data();
+        let _ = inference.forward(decisions.input(&anchor)).scores.into_data();
     }
     let batched = 2.0 * args.decisions as f64 / start.elapsed().as_secs_f64();
     let copies = [inference.clone(), inference.clone()];
@@ -314,19 +288,10 @@ pub fn selector(args: SelectorBench) -> anyhow::Result<()> {
         for model in &copies {
             let plain = plain.clone();
             scope.spawn(move || {
-                let (images, state, commands, pool, actions, valid) = input(1, 40, &plain);
+                let (decisions, pool) = input(1, 40, &plain);
                 let anchor = model.anchor(pool, &[2]);
                 for _ in 0..args.decisions {
-                    let input = SelectorInput {
-                        images: images.clone(),
-                        state: state.clone(),
-                        commands: commands.clone(),
-                        anchor: anchor.clone(),
-                        actions: actions.clone(),
-                        valid: valid.clone(),
-                        environment: None,
-                    };
-                    let _ = model.forward(input).scores.into_data();
+                    let _ = model.forward(decisions.input(&anchor)).scores.into_data();
                 }
             });
         }
@@ -337,6 +302,30 @@ pub fn selector(args: SelectorBench) -> anyhow::Result<()> {
         batched / threaded
     );
     Ok(())
+}
+
+/// A fixed batch of decisions, everything but the anchor: the selector's input again for
+/// each timed pass.
+struct Decisions {
+    images: Tensor<5>,
+    state: Tensor<2>,
+    commands: Commands,
+    actions: Tensor<3>,
+    valid: Tensor<2, Bool>,
+}
+
+impl Decisions {
+    fn input(&self, anchor: &Tensor<2>) -> SelectorInput {
+        SelectorInput {
+            images: self.images.clone(),
+            state: self.state.clone(),
+            commands: self.commands.clone(),
+            anchor: anchor.clone(),
+            actions: self.actions.clone(),
+            valid: self.valid.clone(),
+            environment: None,
+        }
+    }
 }
 
 fn trainable_params<M: Module>(module: &M) -> usize {

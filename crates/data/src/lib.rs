@@ -8,12 +8,13 @@
 //! - [`camera`]: decoded camera images and how a camera is stored (image or video).
 //! - [`synth`]: synthetic datasets and paper-scale metadata for tests and benchmarks.
 //! - [`import`]: MCAP / ROS 2 recordings and external subtask annotations.
+//! - [`files`]: publishing a folder whole (staged, then renamed into place).
 //! - [`lock`]: one writer per output directory (an advisory lock naming its holder).
 //! - [`video`]: camera frames stored as video (AV1 / H.264 / HEVC mp4), decoded by FFmpeg.
 
 pub mod camera;
 pub mod error;
-mod files;
+pub mod files;
 pub mod ids;
 pub mod import;
 pub mod keys;

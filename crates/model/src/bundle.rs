@@ -24,6 +24,7 @@ use std::path::{Path, PathBuf};
 use burn::module::Module;
 use burn::tensor::Device;
 use serde::{Deserialize, Serialize};
+use sparkvla_data::files::{Siblings, publish};
 use sparkvla_data::loader::ChunkSource;
 use sparkvla_data::stats::{NORM_STATS, NormStats};
 
@@ -174,15 +175,8 @@ pub fn copy_bundle(from: &Path, out: &Path) -> Result<(), ModelError> {
 
 /// Runs `fill` on a hidden sibling of `out` and renames it into place.
 fn staged(out: &Path, fill: impl FnOnce(&Path) -> Result<(), ModelError>) -> Result<(), ModelError> {
-    let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "policy".into());
-    let parent = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    std::fs::create_dir_all(parent).map_err(|e| ModelError::io(parent, e))?;
-    let (staging, old) = (parent.join(format!(".{name}.partial")), parent.join(format!(".{name}.old")));
-    // A writer killed between its two renames left the earlier bundle aside: put it back.
-    if !out.exists() && old.exists() {
-        std::fs::rename(&old, out).map_err(|e| ModelError::io(out, e))?;
-    }
-    // Only a bundle (its files and nothing else) or an empty folder is replaced.
+    // Only a bundle (its files and nothing else) or an empty folder is replaced; refused
+    // here, with the bundle's own message, before `publish` looks.
     let replaceable = std::fs::read_dir(out)
         .is_ok_and(|entries| entries.flatten().all(|e| FILES.contains(&&*e.file_name().to_string_lossy())));
     if out.exists() && !replaceable {
@@ -191,26 +185,7 @@ fn staged(out: &Path, fill: impl FnOnce(&Path) -> Result<(), ModelError>) -> Res
             message: "exists and is not a policy bundle; refusing to replace it".into(),
         });
     }
-    for stale in [&staging, &old] {
-        if stale.exists() {
-            std::fs::remove_dir_all(stale).map_err(|e| ModelError::io(stale, e))?;
-        }
-    }
-    std::fs::create_dir(&staging).map_err(|e| ModelError::io(&staging, e))?;
-    if let Err(error) = fill(&staging) {
-        let _ = std::fs::remove_dir_all(&staging);
-        return Err(error);
-    }
-    // The earlier bundle goes aside and is removed last, so a whole one is always at `out`
-    // or beside it.
-    if out.exists() {
-        std::fs::rename(out, &old).map_err(|e| ModelError::io(out, e))?;
-    }
-    std::fs::rename(&staging, out).map_err(|e| ModelError::io(out, e))?;
-    if old.exists() {
-        std::fs::remove_dir_all(&old).map_err(|e| ModelError::io(&old, e))?;
-    }
-    Ok(())
+    publish(out, Siblings::Hidden, |_| true, fill)
 }
 
 fn fill(dir: &Path, contents: &BundleContents<'_>) -> Result<(), ModelError> {

@@ -6,7 +6,7 @@ use super::build::{BuildReport, SkippedRecord};
 use super::config::LabelConfig;
 use super::table::LabelTable;
 use crate::error::{DataError, Origin, Result};
-use crate::files::{publish, write_json};
+use crate::files::{Siblings, publish, write_json};
 use crate::lerobot::{CodebaseVersion, Dataset};
 use crate::parquet_io::{WriteOptions, read_parquet, write_parquet};
 use crate::record::RecordKind;
@@ -168,7 +168,7 @@ impl LabelSet {
                         .all(|e| [LABELS_JSON, LABELS_PARQUET].contains(&&*e.file_name().to_string_lossy()))
                 })
         };
-        publish(dir, earlier, |staging| self.write_files(staging))
+        publish(dir, Siblings::Visible, earlier, |staging| self.write_files(staging))
     }
 
     fn write_files(&self, dir: &Path) -> Result<()> {
