@@ -37,10 +37,16 @@ elapsed "collecting"
 elapsed "pretraining, then training the planner and the selector"
 # The suite records simulator state, so the pretraining also regresses it (an auxiliary
 # target; the policy never reads it): held-out planner exact match 58 % against 43 % without.
+# 900 pretraining steps, not 300: the planner then sees whether the fetched object lies in
+# the opened drawer (14 → 3 wrong of the val cases' drawer decisions). The selector scores
+# recorded and proposed chunks at even odds: on recorded chunks alone it learns that the
+# next subtask's motion means STOP, never shown in the loop, and keeps going after goals
+# (closed-loop stop accuracy 55 → 93 % on val). README: "Pretraining longer, mixed chunks".
 "$bin" train --config configs/mini.toml --set data.labels="$run/labels" --set data.validation="$run/labels-val" \
     --set train.run_dir="$run/train" --set train.pretrain.environment_weight=1 \
+    --set train.pretrain.steps=900 --set train.pretrain.warmup=90 \
     --set train.planner.steps=800 --set train.planner.warmup=80 \
-    --set train.selector.steps=3000 --set train.selector.warmup=300
+    --set train.selector.steps=3000 --set train.selector.warmup=300 --set train.selector.chunk=mixed
 # The trained selector as a portable policy bundle: the evaluations below run from it.
 "$bin" export --checkpoint "$run/train" --out "$run/policy"
 "$bin" eval offline --policy "$run/policy" --labels "$run/labels-val" --out "$run/eval/offline"
@@ -48,7 +54,7 @@ elapsed "training the stop-head baseline on the same planner, labels and budget"
 "$bin" train --config configs/mini.toml --set data.labels="$run/labels" --set data.validation="$run/labels-val" \
     --set train.run_dir="$run/train-stop-head" --set 'train.phases=["selector"]' \
     --set train.selector.planner="$run/train/planner" --set train.selector.objective=stop-head \
-    --set train.selector.steps=3000 --set train.selector.warmup=300
+    --set train.selector.steps=3000 --set train.selector.warmup=300 --set train.selector.chunk=mixed
 elapsed "closed-loop evaluation"
 "$bin" eval sim --policy "$run/policy" --conditions all --cases "$cases" --out "$run/eval/selector"
 "$bin" eval sim --policy "$run/policy" --planner oracle --conditions all --cases "$cases" \

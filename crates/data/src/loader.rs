@@ -10,6 +10,7 @@ pub use crate::camera::{CameraImage, decode_png, encode_png};
 use crate::error::{DataError, Origin, Result, collect_in_order};
 use crate::ids::{DatasetIndex, EpisodeIndex, SampleId};
 use crate::keys;
+use crate::labels::jitter::{Stream, below, counter_hash};
 use crate::labels::{DecisionSampleRef, LabelConfig, LabelSet, Priorities};
 use crate::lerobot::{Dataset, EpisodeFrames};
 use crate::proposals::ProposalTable;
@@ -69,6 +70,10 @@ pub enum ChunkSource {
     /// What the executor proposed at `t` for the sample's own command
     /// (`meta/proposals.parquet`), as the policy sees it in the loop.
     Proposal,
+    /// One of the two, drawn per sample and epoch at even odds: neither chunk's cue can
+    /// decide a sample alone (after a boundary the recorded chunk is the next subtask's
+    /// motion, which the loop never shows), so the scores must also read the scene.
+    Mixed,
 }
 
 /// Options of [`DecisionLoader`].
@@ -202,7 +207,7 @@ impl<'a> DecisionLoader<'a> {
             .collect::<Result<_>>()?;
         let proposals = match config.chunk {
             ChunkSource::Recorded => Vec::new(),
-            ChunkSource::Proposal => datasets
+            ChunkSource::Proposal | ChunkSource::Mixed => datasets
                 .iter()
                 .map(|dataset| proposal_table(dataset, labels.manifest.config.horizon))
                 .collect::<Result<_>>()?,
@@ -285,13 +290,20 @@ impl<'a> DecisionLoader<'a> {
         // Validity follows the recording either way: the labels rank only prefixes that end
         // inside it.
         let chunk_valid: Vec<bool> = (0..h).map(|n| t + n < frames.len()).collect();
-        match self.config.chunk {
+        let source = match self.config.chunk {
+            ChunkSource::Mixed => {
+                let bits = counter_hash(config.seed, Stream::ChunkSource, epoch, sample.sample_id.get());
+                if below(bits, 2) == 0 { ChunkSource::Recorded } else { ChunkSource::Proposal }
+            }
+            source => source,
+        };
+        match source {
             ChunkSource::Recorded => {
                 for n in (0..h).filter(|&n| chunk_valid[n]) {
                     chunk[n * da..(n + 1) * da].copy_from_slice(frames.action_at(t + n));
                 }
             }
-            ChunkSource::Proposal => {
+            ChunkSource::Proposal | ChunkSource::Mixed => {
                 let table = &self.proposals[sample.dataset_index.get() as usize];
                 let proposed = table
                     .get(sample.episode_index.get(), sample.segment_index.get(), sample.t)

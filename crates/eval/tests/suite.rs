@@ -192,6 +192,26 @@ fn collected_demonstrations_mark_each_goal_and_rollouts_include_mistakes() {
     let differ = after.iter().filter(|(p, r)| p.chunk != r.chunk).count();
     assert!(differ * 10 >= after.len() * 9, "{differ} of {} post-boundary chunks differ", after.len());
     assert!(proposed.iter().all(|p| p.chunk.len() == config.horizon * sparkvla_eval::sim::ACTION_DIM));
+
+    // Mixed chunks are one or the other, both often, the same on every load and drawn
+    // again each epoch.
+    let mixed = DecisionLoader::new(&datasets, &labels, raw(ChunkSource::Mixed)).unwrap();
+    let from_recorded = |mixed: &[sparkvla_data::loader::DecisionSample]| -> Vec<bool> {
+        mixed
+            .iter()
+            .zip(proposed.iter().zip(&recorded))
+            .map(|(m, (p, r))| {
+                assert!(m.chunk == p.chunk || m.chunk == r.chunk, "{} is neither chunk", m.sample.sample_id);
+                m.chunk == r.chunk && m.chunk != p.chunk
+            })
+            .collect()
+    };
+    let first = from_recorded(&mixed.load(&draws).unwrap());
+    assert_eq!(first, from_recorded(&mixed.load(&draws).unwrap()));
+    let share = first.iter().filter(|&&r| r).count() as f64 / first.len() as f64;
+    assert!((0.3..0.7).contains(&share), "{share} of the chunks recorded");
+    let next_epoch: Vec<_> = draws.iter().map(|&(id, _)| (id, 1)).collect();
+    assert_ne!(first, from_recorded(&mixed.load(&next_epoch).unwrap()));
 }
 
 #[test]

@@ -204,8 +204,9 @@ pub struct SelectorPhase {
     /// recorded simulator state as one more context token. It bounds what the features
     /// could reach; `eval sim` refuses it.
     pub privileged: bool,
-    /// The chunk each sample is scored on: the recorded actions, or what the executor
-    /// proposed at that frame for the sample's command (datasets that record proposals).
+    /// The chunk each sample is scored on: the recorded actions, what the executor
+    /// proposed at that frame for the sample's command (datasets that record proposals),
+    /// or one of the two per sample and epoch.
     pub chunk: ChunkSource,
 }
 

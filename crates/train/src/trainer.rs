@@ -154,7 +154,7 @@ fn run(
         Some(Corpus::open(&config.data.validation, &config.model)?)
     };
     preflight(config)?;
-    if config.train.phases.contains(&Phase::Selector) && config.train.selector.chunk == ChunkSource::Proposal
+    if config.train.phases.contains(&Phase::Selector) && config.train.selector.chunk != ChunkSource::Recorded
     {
         // Before any phase runs: a dataset without proposals fails here, not hours later.
         corpus.loader(config.data.episode_cache, ChunkSource::Proposal)?;

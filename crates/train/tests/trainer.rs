@@ -227,7 +227,7 @@ fn a_lora_planner_phase_saves_its_adapters_and_feeds_the_selector_phase() {
     let selector = checkpoint::last(&run.join("selector")).unwrap().unwrap();
     // The run's own planner is recorded relative to the run, so the run can move.
     let state = checkpoint::read_state(&selector).unwrap();
-    assert!(state.planner_weights.as_deref().is_some_and(std::path::Path::is_relative), "{state:?}");
+    assert!(state.planner_weights.as_deref().is_some_and(Path::is_relative), "{state:?}");
     assert_eq!(state.planner(&selector).unwrap(), Some(planner));
 }
 

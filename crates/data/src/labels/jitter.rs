@@ -22,6 +22,8 @@ pub enum Stream {
     SamplerPool = 1,
     /// The mixed sampler's choice inside a pool.
     SamplerIndex = 2,
+    /// A sample's chunk under `ChunkSource::Mixed`.
+    ChunkSource = 3,
 }
 
 /// 64 random bits for `(seed, stream, epoch, counter)`.
