@@ -290,36 +290,33 @@ impl<'a> DecisionLoader<'a> {
         // Validity follows the recording either way: the labels rank only prefixes that end
         // inside it.
         let chunk_valid: Vec<bool> = (0..h).map(|n| t + n < frames.len()).collect();
-        let source = match self.config.chunk {
+        let recorded = match self.config.chunk {
+            ChunkSource::Recorded => true,
+            ChunkSource::Proposal => false,
             ChunkSource::Mixed => {
-                let bits = counter_hash(config.seed, Stream::ChunkSource, epoch, sample.sample_id.get());
-                if below(bits, 2) == 0 { ChunkSource::Recorded } else { ChunkSource::Proposal }
+                below(counter_hash(config.seed, Stream::ChunkSource, epoch, sample.sample_id.get()), 2) == 0
             }
-            source => source,
         };
-        match source {
-            ChunkSource::Recorded => {
-                for n in (0..h).filter(|&n| chunk_valid[n]) {
-                    chunk[n * da..(n + 1) * da].copy_from_slice(frames.action_at(t + n));
-                }
+        if recorded {
+            for n in (0..h).filter(|&n| chunk_valid[n]) {
+                chunk[n * da..(n + 1) * da].copy_from_slice(frames.action_at(t + n));
             }
-            ChunkSource::Proposal | ChunkSource::Mixed => {
-                let table = &self.proposals[sample.dataset_index.get() as usize];
-                let proposed = table
-                    .get(sample.episode_index.get(), sample.segment_index.get(), sample.t)
-                    .ok_or_else(|| {
-                        DataError::invalid(
-                            Origin::file(dataset.root().join(keys::PROPOSALS_PATH)).episode(sample.episode_index),
-                            format!(
-                                "no chunk for segment {} at frame {} ({}): the proposals were recorded for other decision frames than these labels have; collect again with the labels' configuration",
-                                sample.segment_index.get(),
-                                sample.t,
-                                sample.sample_id
-                            ),
-                        )
-                    })?;
-                chunk.copy_from_slice(proposed);
-            }
+        } else {
+            let table = &self.proposals[sample.dataset_index.get() as usize];
+            let proposed = table
+                .get(sample.episode_index.get(), sample.segment_index.get(), sample.t)
+                .ok_or_else(|| {
+                    DataError::invalid(
+                        Origin::file(dataset.root().join(keys::PROPOSALS_PATH)).episode(sample.episode_index),
+                        format!(
+                            "no chunk for segment {} at frame {} ({}): the proposals were recorded for other decision frames than these labels have; collect again with the labels' configuration",
+                            sample.segment_index.get(),
+                            sample.t,
+                            sample.sample_id
+                        ),
+                    )
+                })?;
+            chunk.copy_from_slice(proposed);
         }
         let onset_frame = sample.onset_frame as usize;
         let mut state = frames.state_at(t).to_vec();

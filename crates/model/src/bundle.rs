@@ -93,8 +93,8 @@ pub struct PolicyManifest {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub lambda_stop: Option<f64>,
     /// The chunks it was scored on in training (recorded, the executor's proposals, or
-    /// mixed): what
-    /// an offline evaluation scores it on (absent from bundles that predate the field).
+    /// mixed): what an offline evaluation scores it on (absent from bundles that predate
+    /// the field).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub chunk: Option<ChunkSource>,
     /// Camera feature keys in the order the model takes them.
