@@ -24,7 +24,7 @@ const APPROACH_HEIGHT: f64 = 0.05;
 /// The next action for `subtask` in `world`.
 pub fn act(subtask: &Subtask, world: &World) -> [f32; ACTION_DIM] {
     match *subtask {
-        Subtask::Put { object, place } => put(world, object, place),
+        Subtask::Put { object, place, .. } => put(world, object, place),
         Subtask::Open(d) => slide(world, d, DRAWER_TRAVEL, subtask),
         Subtask::Close(d) => slide(world, d, 0.0, subtask),
     }
@@ -35,7 +35,7 @@ pub fn act(subtask: &Subtask, world: &World) -> [f32; ACTION_DIM] {
 /// the "far from / near the command's object or target" of the paper's Fig. 3.
 pub fn focus(subtask: &Subtask, world: &World) -> [f64; 3] {
     match *subtask {
-        Subtask::Put { object, place } => match world.held {
+        Subtask::Put { object, place, .. } => match world.held {
             Some(Grip::Object(i)) if i == object => match place {
                 Place::Compartment(c) => scene::compartment_centre(c),
                 Place::Drawer(d) => scene::drawer_centre(d, world.drawers[d]),

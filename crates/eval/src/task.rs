@@ -8,7 +8,7 @@ use crate::sim::{Grip, Layout, World};
 use serde::{Deserialize, Serialize};
 use std::fmt;
 
-/// Where an object is put.
+/// Where an object is put (or, in a command that names it, taken from).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub enum Place {
     /// A compartment of the tray.
@@ -26,6 +26,11 @@ pub enum Subtask {
         object: usize,
         /// Destination.
         place: Place,
+        /// Where the object is taken from, when the command names it. The planner's only
+        /// memory is its history of commands (the paper's semantic history), so a later
+        /// subtask that depends on this place ("return it to where it was") can be planned
+        /// only if an earlier command wrote it down. The goal does not depend on it.
+        from: Option<Place>,
     },
     /// Pull drawer `d` open.
     Open(usize),
@@ -42,23 +47,31 @@ impl Subtask {
     /// The command the planner should produce for this subtask.
     pub fn command(&self) -> String {
         match *self {
-            Self::Put { object, place: Place::Compartment(c) } => {
-                format!("put the {} in the {} compartment", OBJECTS[object].name, COMPARTMENTS[c])
+            Self::Put { object, place, from: None } => {
+                format!("put the {} in the {place}", OBJECTS[object].name)
             }
-            Self::Put { object, place: Place::Drawer(d) } => {
-                format!("put the {} in the {} drawer", OBJECTS[object].name, DRAWERS[d])
+            Self::Put { object, place, from: Some(from) } => {
+                format!("move the {} from the {from} to the {place}", OBJECTS[object].name)
             }
             Self::Open(d) => format!("open the {} drawer", DRAWERS[d]),
             Self::Close(d) => format!("close the {} drawer", DRAWERS[d]),
         }
     }
 
-    /// Every subtask the suite knows.
+    /// Every subtask the suite knows: puts from anywhere, and moves out of a compartment
+    /// into any other place.
     pub fn all() -> Vec<Self> {
         let mut all = Vec::new();
         for object in 0..OBJECTS.len() {
-            all.extend((0..COMPARTMENTS.len()).map(|c| Self::Put { object, place: Place::Compartment(c) }));
-            all.extend((0..DRAWERS.len()).map(|d| Self::Put { object, place: Place::Drawer(d) }));
+            for place in Place::all() {
+                all.push(Self::Put { object, place, from: None });
+                all.extend(
+                    (0..COMPARTMENTS.len())
+                        .map(Place::Compartment)
+                        .filter(|&from| from != place)
+                        .map(|from| Self::Put { object, place, from: Some(from) }),
+                );
+            }
         }
         all.extend((0..DRAWERS.len()).map(Self::Open));
         all.extend((0..DRAWERS.len()).map(Self::Close));
@@ -83,13 +96,30 @@ impl Subtask {
     /// The goal predicate on the simulator state.
     pub fn done(&self, world: &World) -> bool {
         match *self {
-            Self::Put { object, place } => {
+            Self::Put { object, place, .. } => {
                 world.held != Some(Grip::Object(object)) && is_in(world, object, place)
             }
             Self::Open(d) => {
                 world.held != Some(Grip::Handle(d)) && world.drawers[d] > OPEN_SHARE * scene::DRAWER_TRAVEL
             }
             Self::Close(d) => world.held != Some(Grip::Handle(d)) && world.drawers[d] < CLOSED_BELOW,
+        }
+    }
+}
+
+impl Place {
+    /// Every compartment, then every drawer.
+    pub fn all() -> impl Iterator<Item = Self> {
+        (0..COMPARTMENTS.len()).map(Self::Compartment).chain((0..DRAWERS.len()).map(Self::Drawer))
+    }
+}
+
+/// As commands name it: `left compartment`, `right drawer`.
+impl fmt::Display for Place {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match *self {
+            Self::Compartment(c) => write!(f, "{} compartment", COMPARTMENTS[c]),
+            Self::Drawer(d) => write!(f, "{} drawer", DRAWERS[d]),
         }
     }
 }
@@ -243,15 +273,19 @@ impl Task {
             Family::Arrange => {
                 let count = 2 + rng.index(2);
                 let subtasks: Vec<Subtask> = (0..count)
-                    .map(|k| Subtask::Put { object: order[k], place: Place::Compartment(compartments[k]) })
+                    .map(|k| Subtask::Put {
+                        object: order[k],
+                        place: Place::Compartment(compartments[k]),
+                        from: None,
+                    })
                     .collect();
-                let parts: Vec<String> = subtasks
-                    .iter()
-                    .map(|s| match s {
-                        Subtask::Put { object, place: Place::Compartment(c) } => {
-                            format!("the {} in the {} compartment", OBJECTS[*object].name, COMPARTMENTS[*c])
-                        }
-                        _ => unreachable!("arrange puts objects into compartments"),
+                let parts: Vec<String> = (0..count)
+                    .map(|k| {
+                        format!(
+                            "the {} in the {}",
+                            OBJECTS[order[k]].name,
+                            Place::Compartment(compartments[k])
+                        )
                     })
                     .collect();
                 (format!("sort the tray: put {}", parts.join(" and ")), subtasks)
@@ -260,7 +294,7 @@ impl Task {
                 let (object, d) = (order[0], rng.index(DRAWERS.len()));
                 let subtasks = vec![
                     Subtask::Open(d),
-                    Subtask::Put { object, place: Place::Drawer(d) },
+                    Subtask::Put { object, place: Place::Drawer(d), from: None },
                     Subtask::Close(d),
                 ];
                 (format!("store the {} in the {} drawer", OBJECTS[object].name, DRAWERS[d]), subtasks)
@@ -274,7 +308,7 @@ impl Task {
                 for d in 0..=inside {
                     subtasks.push(Subtask::Open(d));
                     if d == inside {
-                        subtasks.push(Subtask::Put { object, place: Place::Compartment(c) });
+                        subtasks.push(Subtask::Put { object, place: Place::Compartment(c), from: None });
                     }
                     subtasks.push(Subtask::Close(d));
                 }
@@ -290,11 +324,13 @@ impl Task {
                 let (object, c, d) = (order[0], compartments[0], rng.index(DRAWERS.len()));
                 objects[object] = scene::compartment_centre(c);
                 drawers[d] = scene::DRAWER_TRAVEL;
+                // The first command names the compartment, so that the last one can be
+                // planned from the history once the tray no longer shows it.
                 let subtasks = vec![
-                    Subtask::Put { object, place: Place::Drawer(d) },
+                    Subtask::Put { object, place: Place::Drawer(d), from: Some(Place::Compartment(c)) },
                     Subtask::Close(d),
                     Subtask::Open(d),
-                    Subtask::Put { object, place: Place::Compartment(c) },
+                    Subtask::Put { object, place: Place::Compartment(c), from: None },
                 ];
                 (
                     format!(
@@ -358,7 +394,7 @@ mod tests {
 
     #[test]
     fn placement_predicates_need_the_object_inside_and_released() {
-        let put = Subtask::Put { object: 0, place: Place::Compartment(1) };
+        let put = Subtask::Put { object: 0, place: Place::Compartment(1), from: None };
         let inside = world([scene::compartment_centre(1), AWAY, AWAY, AWAY], [0.0; 2], None);
         assert!(put.done(&inside));
         let held = World { held: Some(Grip::Object(0)), ..inside.clone() };
@@ -368,14 +404,14 @@ mod tests {
         let lifted =
             world([[scene::COMPARTMENT_X[1], scene::TRAY_Y, 0.12], AWAY, AWAY, AWAY], [0.0; 2], None);
         assert!(!put.done(&lifted), "above the tray is not in it");
-        let in_drawer = Subtask::Put { object: 0, place: Place::Drawer(0) };
+        let in_drawer = Subtask::Put { object: 0, place: Place::Drawer(0), from: None };
         let open = world(
             [scene::drawer_centre(0, scene::DRAWER_TRAVEL), AWAY, AWAY, AWAY],
             [scene::DRAWER_TRAVEL, 0.0],
             None,
         );
         assert!(in_drawer.done(&open));
-        assert!(!Subtask::Put { object: 0, place: Place::Drawer(1) }.done(&open));
+        assert!(!Subtask::Put { object: 0, place: Place::Drawer(1), from: None }.done(&open));
     }
 
     #[test]
@@ -410,8 +446,8 @@ mod tests {
     #[test]
     fn progress_counts_predicates_in_order_and_undoing_a_placement_fails() {
         let subtasks = [
-            Subtask::Put { object: 0, place: Place::Compartment(0) },
-            Subtask::Put { object: 1, place: Place::Compartment(2) },
+            Subtask::Put { object: 0, place: Place::Compartment(0), from: None },
+            Subtask::Put { object: 1, place: Place::Compartment(2), from: None },
         ];
         let mut progress = Progress::default();
         // The second goal alone does not count before the first.
@@ -438,5 +474,21 @@ mod tests {
         let object = find.subtasks.iter().find_map(Subtask::related_object).unwrap();
         let start = world(find.layout.objects, find.layout.drawers, None);
         assert!(is_hidden(&start, object), "the object to find starts in a closed drawer");
+    }
+
+    #[test]
+    fn recall_writes_the_compartment_into_its_first_command_and_returns_the_object_there() {
+        for index in 0..6 {
+            let task = Task::generate(Family::Recall, Split::Val.seed(Family::Recall, index));
+            let start = world(task.layout.objects, task.layout.drawers, None);
+            let (first, last) = (task.subtasks[0], task.subtasks[3]);
+            let Subtask::Put { object, from: Some(from), .. } = first else {
+                panic!("recall starts by moving the object out of its compartment: {first}")
+            };
+            assert!(is_in(&start, object, from), "{first}: the object starts where the command says");
+            assert_eq!(last, Subtask::Put { object, place: from, from: None });
+            assert!(first.command().contains(&from.to_string()));
+            assert!(!last.command().contains("from"));
+        }
     }
 }
