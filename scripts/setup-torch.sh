@@ -5,7 +5,8 @@
 #
 #   bash scripts/setup-torch.sh && .venv-torch/bin/python scripts/make_goldens.py
 #
-# and by `sparkvla bench scorer` for its PyTorch reference (scripts/bench_reference.py).
+# and by `sparkvla bench scorer` and `bench selector` for their PyTorch references
+# (scripts/bench_reference.py, scripts/bench_selector_reference.py).
 #
 # Everything comes from PyPI. The list is fully pinned and installed with --no-deps, so torch's
 # metadata does not pull the ~3 GB of CUDA wheels it asks for: only the CUDA libraries torch needs

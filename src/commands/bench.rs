@@ -61,7 +61,7 @@ pub struct ReferenceArgs {
     #[arg(long)]
     pub no_reference: bool,
     /// Python interpreter for the reference (default: .venv/bin/python if present, else python3;
-    /// the scorer bench prefers .venv-torch/bin/python).
+    /// the scorer and selector benches prefer .venv-torch/bin/python).
     #[arg(long)]
     pub python: Option<PathBuf>,
 }

@@ -1,9 +1,10 @@
 //! `sparkvla bench scorer|selector`: training-step throughput of the scoring head
 //! (against the PyTorch eager reference `scripts/bench_reference.py`, run as a child
-//! process with the same shapes and threads) and of the whole mini selector, and
-//! the latency of one closed-loop decision.
+//! process with the same shapes and threads) and of the whole selector (against
+//! `scripts/bench_selector_reference.py`, which first shows it computes burn's loss on
+//! burn's weights and batch), and the latency of one closed-loop decision.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context as _;
@@ -14,6 +15,8 @@ use clap::Args;
 use serde::Deserialize;
 use sparkvla_model::context::Commands;
 use sparkvla_model::device::DeviceKind;
+use sparkvla_model::selector::SelectorConfig;
+use sparkvla_model::weights::save_module;
 use sparkvla_model::{ModelPreset, SelectorInput};
 
 use super::bench::{ReferenceArgs, repo_file, run_reference};
@@ -56,6 +59,8 @@ pub struct SelectorBench {
     /// Compute device: flex, libtorch (feature tch) or cuda[:N] (feature cuda).
     #[arg(long, default_value = "flex")]
     device: DeviceKind,
+    #[command(flatten)]
+    reference: ReferenceArgs,
 }
 
 fn load_preset(name: &str) -> anyhow::Result<ModelPreset> {
@@ -194,6 +199,117 @@ fn torch_python() -> Option<PathBuf> {
     python.exists().then_some(python)
 }
 
+#[derive(Debug, Deserialize)]
+struct SelectorReference {
+    samples_per_s: f64,
+    step_s: f64,
+    params: usize,
+    trainable: usize,
+    torch: String,
+    threads: usize,
+    /// The first step's loss on the weights and batch it was given, before any update.
+    loss: Option<f64>,
+}
+
+/// Largest relative gap allowed between burn's and PyTorch's first-step loss. The same graph
+/// in f32 lands within about 1e-7 (relative) of its f64 value, so two f32 implementations that
+/// only sum in different orders agree far below this; the smallest slips measured on the mini
+/// selector (a LayerNorm epsilon of 1e-6 for 1e-5, the tanh GELU in a head, `align_corners`
+/// off) move the loss by 1.5e-4 to 2e-3.
+const LOSS_TOLERANCE: f64 = 1e-4;
+
+/// The reference's shape flags, every one from `config` so the two models cannot drift.
+fn selector_shape_args(config: &SelectorConfig) -> Vec<(&'static str, String)> {
+    let vision = &config.vision;
+    let backbone = &config.context.backbone;
+    vec![
+        ("--cameras", config.cameras.to_string()),
+        ("--image-size", vision.image_size.to_string()),
+        ("--patch-size", vision.patch_size.to_string()),
+        ("--vision-width", vision.hidden_size.to_string()),
+        ("--vision-ff", vision.intermediate_size.to_string()),
+        ("--vision-layers", vision.num_hidden_layers.to_string()),
+        ("--vision-heads", vision.num_attention_heads.to_string()),
+        ("--vision-eps", vision.layer_norm_eps.to_string()),
+        ("--vocab", backbone.vocab_size.to_string()),
+        ("--width", backbone.hidden_size.to_string()),
+        ("--ff", backbone.intermediate_size.to_string()),
+        ("--heads", backbone.num_attention_heads.to_string()),
+        ("--kv-heads", backbone.num_key_value_heads.to_string()),
+        ("--head-dim", backbone.head_dim.to_string()),
+        ("--rms-eps", backbone.rms_norm_eps.to_string()),
+        ("--rope-theta", backbone.rope_theta.to_string()),
+        ("--context-layers", config.context.layers.to_string()),
+        ("--state-dim", config.context.state_dim.to_string()),
+        ("--lora-rank", config.lora.rank.to_string()),
+        ("--lora-alpha", config.lora.alpha.to_string()),
+        ("--anchor-hidden", config.anchor.d_hidden.to_string()),
+        ("--anchor-heads", config.anchor.num_heads.to_string()),
+        ("--tokens", config.pruning.tokens.to_string()),
+        ("--queries", config.pruning.queries.to_string()),
+        ("--coord-width", config.pruning.width.to_string()),
+        ("--coord-heads", config.pruning.num_heads.to_string()),
+        ("--scorer-width", config.scorer.d_model.to_string()),
+        ("--scorer-layers", config.scorer.num_layers.to_string()),
+        ("--scorer-heads", config.scorer.num_heads.to_string()),
+        ("--scorer-ff", config.scorer.d_ff.to_string()),
+        ("--scorer-eps", config.scorer.layer_norm_eps.to_string()),
+        ("--horizon", config.scorer.horizon.to_string()),
+        ("--action-dim", config.scorer.action_dim.to_string()),
+    ]
+}
+
+/// Writes one batch under the names `scripts/bench_selector_reference.py --inputs` reads.
+fn write_batch(
+    path: &Path,
+    decisions: &Decisions,
+    pool: &Tensor<3>,
+    pool_lengths: &[usize],
+) -> anyhow::Result<()> {
+    use safetensors::Dtype;
+    let floats = |data: TensorData| -> anyhow::Result<Vec<u8>> {
+        let values = data
+            .convert::<f32>()
+            .try_to_vec::<f32>()
+            .map_err(|e| anyhow::anyhow!("reading the batch: {e}"))?;
+        Ok(values.into_iter().flat_map(f32::to_le_bytes).collect())
+    };
+    let integers = |data: TensorData| -> anyhow::Result<Vec<i64>> {
+        data.convert::<i64>().try_to_vec::<i64>().map_err(|e| anyhow::anyhow!("reading the batch: {e}"))
+    };
+    let counts =
+        |values: &[usize]| -> Vec<u8> { values.iter().flat_map(|&v| (v as i64).to_le_bytes()).collect() };
+    let b = pool_lengths.len();
+    let ids = integers(decisions.commands.ids.to_data())?;
+    // Through integers: GPU backends store booleans as integers, flex natively.
+    let valid: Vec<u8> =
+        integers(decisions.valid.clone().int().to_data())?.into_iter().map(|v| u8::from(v != 0)).collect();
+    let tensors: Vec<(&str, Dtype, Vec<usize>, Vec<u8>)> = vec![
+        ("images", Dtype::F32, decisions.images.dims().to_vec(), floats(decisions.images.to_data())?),
+        ("state", Dtype::F32, decisions.state.dims().to_vec(), floats(decisions.state.to_data())?),
+        (
+            "command_ids",
+            Dtype::I64,
+            decisions.commands.ids.dims().to_vec(),
+            ids.into_iter().flat_map(i64::to_le_bytes).collect(),
+        ),
+        ("command_lengths", Dtype::I64, vec![b], counts(&decisions.commands.lengths)),
+        ("actions", Dtype::F32, decisions.actions.dims().to_vec(), floats(decisions.actions.to_data())?),
+        ("valid", Dtype::BOOL, decisions.valid.dims().to_vec(), valid),
+        ("pool", Dtype::F32, pool.dims().to_vec(), floats(pool.to_data())?),
+        ("pool_lengths", Dtype::I64, vec![b], counts(pool_lengths)),
+    ];
+    let views = tensors
+        .iter()
+        .map(|(name, dtype, shape, bytes)| {
+            safetensors::tensor::TensorView::new(*dtype, shape.clone(), bytes)
+                .map(|view| (name.to_string(), view))
+        })
+        .collect::<Result<Vec<_>, _>>()
+        .context("laying out the batch")?;
+    safetensors::serialize_to_file(views, None, path).with_context(|| format!("writing {}", path.display()))
+}
+
 pub fn selector(args: SelectorBench) -> anyhow::Result<()> {
     let preset = load_preset(&args.preset)?;
     let config = preset.selector_config();
@@ -230,21 +346,89 @@ pub fn selector(args: SelectorBench) -> anyhow::Result<()> {
     );
     let (decisions, pool) = input(b, 10, &device);
     let lengths: Vec<usize> = (0..b).map(|i| 1 + i % 3).collect();
-    let mut step = || -> anyhow::Result<()> {
+    let trainable = trainable_params(&model);
+    // The reference is handed these exact weights and this batch, before any update, so
+    // that it can show it computes the same loss before its time is compared.
+    let parity = if args.reference.no_reference {
+        None
+    } else {
+        let dir = tempfile::tempdir().context("creating a folder for the reference's weights and batch")?;
+        let weights = dir.path().join("selector.safetensors");
+        let batch = dir.path().join("batch.safetensors");
+        save_module(&model, &weights).with_context(|| format!("writing {}", weights.display()))?;
+        write_batch(&batch, &decisions, &pool, &lengths)?;
+        Some((dir, weights, batch))
+    };
+    let mut step = || -> anyhow::Result<Tensor<1>> {
         let anchor = model.anchor(pool.clone(), &lengths);
         let loss = model.forward(decisions.input(&anchor)).scores.square().mean();
         let grads = GradientsParams::from_grads(loss.backward(), &model);
         model = optimizer.step(1e-4, model.clone(), grads);
         device.sync().context("device sync")?;
-        Ok(())
+        Ok(loss)
     };
-    step()?;
+    let first_loss = f64::from(
+        step()?
+            .try_into_scalar::<f32>()
+            .map_err(|e| anyhow::anyhow!("reading the first step's loss: {e}"))?,
+    );
     let start = Instant::now();
     for _ in 0..args.steps {
         step()?;
     }
     let step_s = start.elapsed().as_secs_f64() / args.steps as f64;
-    println!("training step (batch {b}): {:.1} samples/s ({step_s:.3} s per step)", b as f64 / step_s);
+    let rate = b as f64 / step_s;
+    println!("training step (batch {b}): {rate:.1} samples/s ({step_s:.3} s per step)");
+
+    if let Some((_dir, weights, batch)) = &parity {
+        let script_args: Vec<String> = [
+            ("--batch", b.to_string()),
+            ("--steps", args.steps.to_string()),
+            // One untimed step, as above.
+            ("--warmup", "1".to_string()),
+            ("--threads", rayon::current_num_threads().to_string()),
+            ("--weights", weights.display().to_string()),
+            ("--inputs", batch.display().to_string()),
+        ]
+        .into_iter()
+        .chain(selector_shape_args(&config))
+        .flat_map(|(flag, value)| [flag.to_string(), value])
+        .collect();
+        let torch_python = ReferenceArgs {
+            python: args.reference.python.clone().or_else(torch_python),
+            no_reference: false,
+        };
+        if let Some(reference) = run_reference::<SelectorReference>(
+            &torch_python,
+            "scripts/bench_selector_reference.py",
+            &script_args,
+            "scripts/setup-torch.sh",
+        ) {
+            anyhow::ensure!(
+                reference.params == model.num_params() && reference.trainable == trainable,
+                "the PyTorch reference has {} parameters ({} trainable), burn's selector {} ({trainable}): the two models differ",
+                reference.params,
+                reference.trainable,
+                model.num_params()
+            );
+            let torch_loss =
+                reference.loss.context("the PyTorch reference reported no loss for the shared batch")?;
+            let gap = (first_loss - torch_loss).abs();
+            println!(
+                "first-step loss on the same weights and batch: burn {first_loss:.7}, PyTorch {torch_loss:.7} (relative gap {:.1e})",
+                gap / first_loss.abs().max(torch_loss.abs())
+            );
+            anyhow::ensure!(
+                gap <= LOSS_TOLERANCE * first_loss.abs().max(torch_loss.abs()),
+                "burn and the PyTorch reference disagree on the first-step loss ({first_loss} against {torch_loss}, more than {LOSS_TOLERANCE} relative): the two models differ"
+            );
+            println!(
+                "PyTorch {} eager ({} threads): {:.1} samples/s ({:.3} s per step)",
+                reference.torch, reference.threads, reference.samples_per_s, reference.step_s
+            );
+            println!("ratio burn / PyTorch: {:.2}×", rate / reference.samples_per_s);
+        }
+    }
 
     // One closed-loop decision: images through the frozen tower, pruning, the shallow
     // pass and the scorer, with the subtask's anchor already cached.
@@ -340,4 +524,51 @@ fn trainable_params<M: Module>(module: &M) -> usize {
     let mut count = Count(0);
     module.visit(&mut count);
     count.0
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_reference_batch_keeps_every_input_under_its_name_type_and_shape() {
+        let device = DeviceKind::Flex.device().unwrap();
+        let decisions = Decisions {
+            images: uniform([2, 2, 3, 4, 4], 1, &device),
+            state: uniform([2, 8], 2, &device),
+            commands: Commands::from_ids(&[vec![4, 5, 6], vec![7]], 0, &device),
+            actions: uniform([2, 3, 7], 3, &device),
+            valid: validity(2, 3, &device),
+        };
+        let pool = uniform([2, 3, 5], 4, &device);
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("batch.safetensors");
+        write_batch(&path, &decisions, &pool, &[1, 3]).unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        let file = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        let tensor = |name: &str| file.tensor(name).unwrap_or_else(|e| panic!("{name}: {e}"));
+        let int64 = |name: &str| -> Vec<i64> {
+            tensor(name).data().chunks(8).map(|b| i64::from_le_bytes(b.try_into().unwrap())).collect()
+        };
+        use safetensors::Dtype;
+        for (name, dtype, shape) in [
+            ("images", Dtype::F32, vec![2, 2, 3, 4, 4]),
+            ("state", Dtype::F32, vec![2, 8]),
+            ("command_ids", Dtype::I64, vec![2, 3]),
+            ("command_lengths", Dtype::I64, vec![2]),
+            ("actions", Dtype::F32, vec![2, 3, 7]),
+            ("valid", Dtype::BOOL, vec![2, 4]),
+            ("pool", Dtype::F32, vec![2, 3, 5]),
+            ("pool_lengths", Dtype::I64, vec![2]),
+        ] {
+            assert_eq!((tensor(name).dtype(), tensor(name).shape().to_vec()), (dtype, shape), "{name}");
+        }
+        assert_eq!(file.len(), 8);
+        assert_eq!(int64("command_ids")[..4], [4, 5, 6, 7]);
+        assert_eq!((int64("command_lengths"), int64("pool_lengths")), (vec![3, 1], vec![1, 3]));
+        // The first row runs past its episode end half-way (n ≤ 1 of H = 3).
+        assert_eq!(tensor("valid").data(), [1, 1, 0, 0, 1, 1, 1, 1]);
+        let first = f32::from_le_bytes(tensor("state").data()[..4].try_into().unwrap());
+        assert_eq!(first, decisions.state.to_data().try_to_vec::<f32>().unwrap()[0]);
+    }
 }
