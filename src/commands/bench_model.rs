@@ -9,7 +9,6 @@ use std::time::Instant;
 
 use anyhow::Context as _;
 use burn::module::Module;
-use burn::optim::{AdamWConfig, GradientsParams};
 use burn::tensor::{Bool, Device, Tensor, TensorData};
 use clap::Args;
 use serde::Deserialize;
@@ -18,6 +17,8 @@ use sparkvla_model::device::DeviceKind;
 use sparkvla_model::selector::SelectorConfig;
 use sparkvla_model::weights::save_module;
 use sparkvla_model::{ModelPreset, SelectorInput};
+use sparkvla_train::micro_batch::{self, StepLoss};
+use sparkvla_train::optim::adamw;
 
 use super::bench::{ReferenceArgs, repo_file, run_reference};
 
@@ -38,6 +39,12 @@ pub struct ScorerBench {
     /// Compute device: flex, libtorch (feature tch) or cuda[:N] (feature cuda).
     #[arg(long, default_value = "flex")]
     device: DeviceKind,
+    /// Parts each step's batch is split into, their forward and backward passes run at
+    /// once on threads of their own, as training does (`train.micro_batch_parts`); 0 = one
+    /// per core on flex, one elsewhere. One by default, as configs/paper.toml: the paper
+    /// preset's operations spread over the cores themselves.
+    #[arg(long, default_value_t = 1)]
+    parts: usize,
     #[command(flatten)]
     reference: ReferenceArgs,
 }
@@ -59,6 +66,11 @@ pub struct SelectorBench {
     /// Compute device: flex, libtorch (feature tch) or cuda[:N] (feature cuda).
     #[arg(long, default_value = "flex")]
     device: DeviceKind,
+    /// Parts each step's batch is split into, their forward and backward passes run at
+    /// once on threads of their own, as training does (`train.micro_batch_parts`); 0 = one
+    /// per core on flex, one elsewhere (as configs/mini.toml).
+    #[arg(long, default_value_t = 0)]
+    parts: usize,
     #[command(flatten)]
     reference: ReferenceArgs,
 }
@@ -103,7 +115,7 @@ pub fn scorer(args: ScorerBench) -> anyhow::Result<()> {
     let config = preset.selector_config().scorer;
     let device = args.device.device()?.autodiff();
     let mut model = config.init(&device);
-    let mut optimizer = AdamWConfig::new().with_epsilon(1e-8).with_weight_decay(0.01).init();
+    let mut optimizer = adamw(0.01);
     let b = args.batch;
     let anchor = uniform([b, config.d_context], 1, &device);
     let hidden = uniform([b, config.d_context], 2, &device);
@@ -120,26 +132,33 @@ pub fn scorer(args: ScorerBench) -> anyhow::Result<()> {
         args.device,
         rayon::current_num_threads()
     );
-    // Forward (with the loss), backward and the optimizer step, timed apart.
-    let mut phases = [0.0f64; 3];
-    let mut step = |phases: &mut [f64; 3]| -> anyhow::Result<()> {
+    let parts = micro_batch::parts(args.parts, args.device, b);
+    // Forward (with the loss) and backward, then the optimizer step, timed apart.
+    let mut phases = [0.0f64; 2];
+    let mut step = |phases: &mut [f64; 2]| -> anyhow::Result<()> {
         let t0 = Instant::now();
-        let scores = model.forward(anchor.clone(), hidden.clone(), actions.clone(), valid.clone());
-        let loss = scores.square().mean();
+        let grads = micro_batch::gradients(&model, b, parts, 1.0, |model, range| {
+            let rows = range.len();
+            let scores = model.forward(
+                anchor.clone().narrow(0, range.start, rows),
+                hidden.clone().narrow(0, range.start, rows),
+                actions.clone().narrow(0, range.start, rows),
+                valid.clone().narrow(0, range.start, rows),
+            );
+            Ok::<_, anyhow::Error>(StepLoss { total: scores.square().mean(), parts: Vec::new() })
+        })?
+        .grads;
         device.sync().context("device sync")?;
         let t1 = Instant::now();
-        let grads = GradientsParams::from_grads(loss.backward(), &model);
-        device.sync().context("device sync")?;
-        let t2 = Instant::now();
         model = optimizer.step(1e-4, model.clone(), grads);
         device.sync().context("device sync")?;
-        for (phase, (from, to)) in phases.iter_mut().zip([(t0, t1), (t1, t2), (t2, Instant::now())]) {
+        for (phase, (from, to)) in phases.iter_mut().zip([(t0, t1), (t1, Instant::now())]) {
             *phase += (to - from).as_secs_f64();
         }
         Ok(())
     };
     for _ in 0..args.warmup {
-        step(&mut [0.0; 3])?;
+        step(&mut [0.0; 2])?;
     }
     let start = Instant::now();
     for _ in 0..args.steps {
@@ -148,11 +167,11 @@ pub fn scorer(args: ScorerBench) -> anyhow::Result<()> {
     let step_s = start.elapsed().as_secs_f64() / args.steps as f64;
     let rate = b as f64 / step_s;
     println!(
-        "burn {}: {rate:.1} samples/s ({:.3} s per forward + backward + AdamW step)",
+        "burn {} (the batch in {parts} parts at once): {rate:.1} samples/s ({:.3} s per forward + backward + AdamW step)",
         args.device, step_s
     );
-    let [forward, backward, update] = phases.map(|p| p / args.steps as f64);
-    println!("  forward {forward:.3} s, backward {backward:.3} s, AdamW {update:.3} s");
+    let [passes, update] = phases.map(|p| p / args.steps as f64);
+    println!("  forward + backward {passes:.3} s, AdamW {update:.3} s");
 
     let script_args: Vec<String> = [
         ("--batch", b),
@@ -170,10 +189,8 @@ pub fn scorer(args: ScorerBench) -> anyhow::Result<()> {
     .iter()
     .flat_map(|(flag, value)| [flag.to_string(), value.to_string()])
     .collect();
-    let torch_python =
-        ReferenceArgs { python: args.reference.python.clone().or_else(torch_python), ..args.reference };
     if let Some(reference) = run_reference::<ScorerReference>(
-        &torch_python,
+        &with_torch_python(&args.reference),
         "scripts/bench_reference.py",
         &script_args,
         "scripts/setup-torch.sh",
@@ -194,9 +211,12 @@ pub fn scorer(args: ScorerBench) -> anyhow::Result<()> {
 }
 
 /// The interpreter of `scripts/setup-torch.sh`'s environment, when it exists.
-fn torch_python() -> Option<PathBuf> {
-    let python = repo_file(".venv-torch/bin/python");
-    python.exists().then_some(python)
+/// `args` with `.venv-torch/bin/python` as the interpreter where none is named and
+/// `scripts/setup-torch.sh` has made it.
+fn with_torch_python(args: &ReferenceArgs) -> ReferenceArgs {
+    let venv = repo_file(".venv-torch/bin/python");
+    let python = args.python.clone().or_else(|| venv.exists().then_some(venv));
+    ReferenceArgs { python, no_reference: args.no_reference }
 }
 
 #[derive(Debug, Deserialize)]
@@ -316,7 +336,7 @@ pub fn selector(args: SelectorBench) -> anyhow::Result<()> {
     let device = args.device.device()?.autodiff();
     let lora = config.lora.clone();
     let mut model = config.init(&device).with_lora(&lora);
-    let mut optimizer = AdamWConfig::new().with_epsilon(1e-8).with_weight_decay(0.01).init();
+    let mut optimizer = adamw(0.01);
     let (b, h) = (args.batch, config.horizon());
     let d = config.context.backbone.hidden_size;
     let image = config.vision.image_size;
@@ -359,26 +379,28 @@ pub fn selector(args: SelectorBench) -> anyhow::Result<()> {
         write_batch(&batch, &decisions, &pool, &lengths)?;
         Some((dir, weights, batch))
     };
-    let mut step = || -> anyhow::Result<Tensor<1>> {
-        let anchor = model.anchor(pool.clone(), &lengths);
-        let loss = model.forward(decisions.input(&anchor)).scores.square().mean();
-        let grads = GradientsParams::from_grads(loss.backward(), &model);
-        model = optimizer.step(1e-4, model.clone(), grads);
+    let parts = micro_batch::parts(args.parts, args.device, b);
+    let mut step = || -> anyhow::Result<f64> {
+        let gradients = micro_batch::gradients(&model, b, parts, 1.0, |model, range| {
+            let anchor =
+                model.anchor(pool.clone().narrow(0, range.start, range.len()), &lengths[range.clone()]);
+            let scores = model.forward(decisions.slice(range).input(&anchor)).scores;
+            Ok::<_, anyhow::Error>(StepLoss { total: scores.square().mean(), parts: Vec::new() })
+        })?;
+        model = optimizer.step(1e-4, model.clone(), gradients.grads);
         device.sync().context("device sync")?;
-        Ok(loss)
+        Ok(gradients.loss)
     };
-    let first_loss = f64::from(
-        step()?
-            .try_into_scalar::<f32>()
-            .map_err(|e| anyhow::anyhow!("reading the first step's loss: {e}"))?,
-    );
+    let first_loss = step()?;
     let start = Instant::now();
     for _ in 0..args.steps {
         step()?;
     }
     let step_s = start.elapsed().as_secs_f64() / args.steps as f64;
     let rate = b as f64 / step_s;
-    println!("training step (batch {b}): {rate:.1} samples/s ({step_s:.3} s per step)");
+    println!(
+        "training step (batch {b} in {parts} parts at once): {rate:.1} samples/s ({step_s:.3} s per step)"
+    );
 
     if let Some((_dir, weights, batch)) = &parity {
         let script_args: Vec<String> = [
@@ -394,12 +416,8 @@ pub fn selector(args: SelectorBench) -> anyhow::Result<()> {
         .chain(selector_shape_args(&config))
         .flat_map(|(flag, value)| [flag.to_string(), value])
         .collect();
-        let torch_python = ReferenceArgs {
-            python: args.reference.python.clone().or_else(torch_python),
-            no_reference: false,
-        };
         if let Some(reference) = run_reference::<SelectorReference>(
-            &torch_python,
+            &with_torch_python(&args.reference),
             "scripts/bench_selector_reference.py",
             &script_args,
             "scripts/setup-torch.sh",
@@ -499,6 +517,21 @@ struct Decisions {
 }
 
 impl Decisions {
+    /// The decisions of `rows`.
+    fn slice(&self, rows: std::ops::Range<usize>) -> Self {
+        let (start, len) = (rows.start, rows.len());
+        Self {
+            images: self.images.clone().narrow(0, start, len),
+            state: self.state.clone().narrow(0, start, len),
+            commands: Commands {
+                ids: self.commands.ids.clone().narrow(0, start, len),
+                lengths: self.commands.lengths[rows].to_vec(),
+            },
+            actions: self.actions.clone().narrow(0, start, len),
+            valid: self.valid.clone().narrow(0, start, len),
+        }
+    }
+
     fn input(&self, anchor: &Tensor<2>) -> SelectorInput {
         SelectorInput {
             images: self.images.clone(),

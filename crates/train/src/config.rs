@@ -103,6 +103,10 @@ pub struct TrainConfig {
     pub validate_every: u64,
     /// Held-out samples used by each validation (spread evenly over the labels).
     pub validation_samples: usize,
+    /// Parts each device's micro-batch is split into, their forward and backward passes
+    /// run at once on threads of their own ([`crate::micro_batch`]); 0 = one per core
+    /// (rayon's thread count) on `flex`, one on libtorch and CUDA.
+    pub micro_batch_parts: usize,
     /// The pretraining phase.
     pub pretrain: PretrainPhase,
     /// The planner phase.
@@ -328,6 +332,7 @@ impl RunConfig {
                 checkpoint_every: 1,
                 validate_every: 1,
                 validation_samples: 1,
+                micro_batch_parts: 0,
                 pretrain: PretrainPhase {
                     optimization: optimization.clone(),
                     lr: 1e-3,

@@ -4,6 +4,7 @@
 //! - [`trainer`]: the phases in order, the optimisation loop, resume, data parallelism.
 //! - [`phases`]: what the planner and selector phases compute; anchor sources.
 //! - [`loss`]: the stop-aware ranking loss (the paper's Algorithm 3).
+//! - [`micro_batch`]: a micro-batch's gradients in parts computed at once on the CPU's cores.
 //! - [`optim`]: AdamW, parameter groups, schedules, global gradient clipping.
 //! - [`checkpoint`]: atomic checkpoints and the `last` pointer.
 //! - [`metrics`], [`plot`]: `metrics.jsonl`, loss curves and histograms as SVG.
@@ -22,6 +23,7 @@ pub mod export;
 pub mod generation;
 pub mod loss;
 pub mod metrics;
+pub mod micro_batch;
 pub mod offline;
 pub mod optim;
 pub mod phases;

@@ -4,20 +4,91 @@
 
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamGroup, ParamId};
 use burn::optim::lr_scheduler::module_lr_scheduler::{ModuleLearningRate, ModuleLrScheduler};
-use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
-use burn::tensor::Tensor;
+use burn::optim::{
+    AdamWState, AdaptiveMomentumState, GradientsParams, LearningRate, ModuleOptimizer, Optimizer,
+};
+use burn::tensor::{Device, Tensor, TensorData};
+use rayon::prelude::*;
 
 use crate::config::{Optimization, ScheduleKind, SelectorRates};
 
 /// AdamW as PyTorch defines it: β = (0.9, 0.999), ε = 1e-8 (burn's default is 1e-5),
-/// decoupled weight decay.
+/// decoupled weight decay; each parameter updated by [`FusedAdamW`].
 pub fn adamw(weight_decay: f64) -> ModuleOptimizer {
-    AdamWConfig::new()
-        .with_beta_1(0.9)
-        .with_beta_2(0.999)
-        .with_epsilon(1e-8)
-        .with_weight_decay(weight_decay as f32)
-        .init()
+    ModuleOptimizer::from(FusedAdamW { beta_1: 0.9, beta_2: 0.999, epsilon: 1e-8, weight_decay })
+}
+
+/// AdamW that updates a parameter and its two moments in one pass over their values,
+/// split across rayon's threads. burn's `AdamW` computes the same update as about fifteen
+/// tensor operations per parameter, each a pass of its own and, below burn's CPU backend's
+/// parallel threshold, on one core. The state is burn's `AdamWState`, so optimizer files
+/// written by either load in the other.
+#[derive(Clone, Debug)]
+pub struct FusedAdamW {
+    /// Decay of the first moment.
+    pub beta_1: f32,
+    /// Decay of the second moment.
+    pub beta_2: f32,
+    /// Added to the second moment's root.
+    pub epsilon: f32,
+    /// Decoupled weight decay, scaled by the learning rate.
+    pub weight_decay: f64,
+}
+
+/// Values per rayon task: large enough that a task outweighs its scheduling.
+const ADAMW_CHUNK: usize = 16 * 1024;
+
+fn f32_values<const D: usize>(tensor: Tensor<D>) -> Vec<f32> {
+    tensor.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32 values")
+}
+
+impl Optimizer for FusedAdamW {
+    type State<const D: usize> = AdamWState<D>;
+
+    fn step<const D: usize>(
+        &self,
+        lr: LearningRate,
+        tensor: Tensor<D>,
+        grad: Tensor<D>,
+        state: Option<Self::State<D>>,
+    ) -> (Tensor<D>, Option<Self::State<D>>) {
+        let (device, shape) = (tensor.device(), tensor.shape());
+        let mut param = f32_values(tensor);
+        let grad = f32_values(grad);
+        let (mut moment_1, mut moment_2, time) = match state {
+            Some(AdamWState { momentum }) => {
+                (f32_values(momentum.moment_1), f32_values(momentum.moment_2), momentum.time + 1)
+            }
+            None => (vec![0.0; param.len()], vec![0.0; param.len()], 1),
+        };
+        let (beta_1, beta_2, epsilon) = (self.beta_1, self.beta_2, self.epsilon);
+        let exponent = i32::try_from(time).unwrap_or(i32::MAX);
+        let correction_1 = 1.0 - beta_1.powi(exponent);
+        let correction_2 = 1.0 - beta_2.powi(exponent);
+        let decay = (1.0 - lr * self.weight_decay) as f32;
+        let rate = lr as f32;
+        param
+            .par_chunks_mut(ADAMW_CHUNK)
+            .zip(moment_1.par_chunks_mut(ADAMW_CHUNK))
+            .zip(moment_2.par_chunks_mut(ADAMW_CHUNK))
+            .zip(grad.par_chunks(ADAMW_CHUNK))
+            .for_each(|(((param, moment_1), moment_2), grad)| {
+                for (((p, m), v), &g) in param.iter_mut().zip(moment_1).zip(moment_2).zip(grad) {
+                    *m = *m * beta_1 + g * (1.0 - beta_1);
+                    *v = *v * beta_2 + g * g * (1.0 - beta_2);
+                    let step = (*m / correction_1) / ((*v / correction_2).sqrt() + epsilon);
+                    *p = *p * decay - step * rate;
+                }
+            });
+        let tensor = |values: Vec<f32>| Tensor::from_data(TensorData::new(values, shape.clone()), &device);
+        let momentum = AdaptiveMomentumState::new(time, tensor(moment_1), tensor(moment_2));
+        (tensor(param), Some(AdamWState { momentum }))
+    }
+
+    fn to_device<const D: usize>(mut state: Self::State<D>, device: &Device) -> Self::State<D> {
+        state.momentum = state.momentum.to_device(device);
+        state
+    }
 }
 
 /// Multiplier of the peak learning rates at optimizer step `step` (0-based): linear
@@ -224,6 +295,45 @@ mod tests {
             assert_eq!(policy.lr_from_param(*id, Some(path)), expected, "{path}");
         }
         assert!(seen.iter().all(|&n| n > 0), "every group has parameters: {seen:?}");
+    }
+
+    /// Steps of `optimizer` on a 130×130 layer (more values than one rayon task takes) at
+    /// a changing rate, on a loss whose gradient differs at every step.
+    fn adamw_steps(
+        mut optimizer: ModuleOptimizer,
+        mut layer: Linear,
+        from: usize,
+        to: usize,
+    ) -> (Linear, ModuleOptimizer) {
+        let device = Device::flex().autodiff();
+        for step in from..to {
+            let x: Vec<f32> = (0..2 * 130).map(|i| ((i + 7 * step) as f32 * 0.13).sin()).collect();
+            let x = Tensor::<2>::from_data(TensorData::new(x, [2, 130]), &device);
+            let loss = layer.forward(x).powf_scalar(3.0).mean();
+            let grads = GradientsParams::from_grads(loss.backward(), &layer);
+            layer = optimizer.step(1e-2 / (1 + step) as f64, layer, grads);
+        }
+        (layer, optimizer)
+    }
+
+    #[test]
+    fn fused_adamw_steps_as_burns_adamw_and_shares_its_saved_state() {
+        let device = Device::flex().autodiff();
+        let layer = LinearConfig::new(130, 130).init(&device);
+        assert!(130 * 130 > ADAMW_CHUNK, "the parallel split is exercised");
+        let burns = || burn::optim::AdamWConfig::new().with_epsilon(1e-8).with_weight_decay(0.05).init();
+        let (expected, _) = adamw_steps(burns(), layer.clone(), 0, 5);
+        // Three steps by burn's AdamW, saved, then two by the fused one from that file.
+        let (halfway, optimizer) = adamw_steps(burns(), layer, 0, 3);
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("optimizer");
+        optimizer.save(&path).unwrap();
+        let (fused, _) = adamw_steps(adamw(0.05).load(&path).unwrap(), halfway, 3, 5);
+        let values = |l: &Linear| l.weight.val().into_data().try_to_vec::<f32>().unwrap();
+        let (a, b) = (values(&expected), values(&fused));
+        let worst = a.iter().zip(&b).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        assert!(worst <= 1e-6, "largest difference {worst}");
+        assert!(a.iter().zip(&b).any(|(x, _)| *x != 0.0));
     }
 
     #[test]

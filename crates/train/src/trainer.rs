@@ -31,6 +31,8 @@ use crate::config::{Optimization, Phase, RunConfig};
 use crate::corpus::Corpus;
 use crate::error::{Result, TrainError};
 use crate::metrics::{self, MetricsLog, Record, StepRecord, ValidationRecord};
+use crate::micro_batch;
+pub use crate::micro_batch::StepLoss;
 use crate::optim::{adamw, add_grads, clip_global_norm, schedule_factor};
 use crate::phases::{PlannerPhaseModel, SelectorPhaseModel};
 use crate::pretrain::PretrainPhaseModel;
@@ -317,15 +319,6 @@ impl std::fmt::Debug for PhaseContext<'_> {
     }
 }
 
-/// The loss of one micro-batch and the numbers logged with it.
-#[derive(Debug)]
-pub struct StepLoss {
-    /// The loss to differentiate: `[1]`.
-    pub total: Tensor<1>,
-    /// Logged parts, each `[1]`: `rank`, `stop`, `token_accuracy`.
-    pub parts: Vec<(&'static str, Tensor<1>)>,
-}
-
 /// What differs between the phases.
 pub trait PhaseModel: Sync {
     /// The trained module.
@@ -519,6 +512,8 @@ impl PhaseContext<'_> {
         }
         let micro = o.batch / o.accumulation;
         let shard = micro / world;
+        let parts =
+            micro_batch::parts(self.config.train.micro_batch_parts, self.config.devices()?[rank], shard);
         let mut last_checkpoint = start.clone();
         let mut validation = None;
         let began = Instant::now();
@@ -534,25 +529,22 @@ impl PhaseContext<'_> {
                 let draws = sampler.next_batch(micro);
                 let mine = &draws[rank * shard..(rank + 1) * shard];
                 let samples = loader.load(mine)?;
-                let loss = phase.loss(&model, &samples, device)?;
-                let scaled = loss.total.clone().div_scalar(o.accumulation as f64);
-                let micro_grads = GradientsParams::from_grads(scaled.backward(), &model);
+                let micro_grads = micro_batch::gradients(
+                    &model,
+                    samples.len(),
+                    parts,
+                    1.0 / o.accumulation as f64,
+                    |model, range| phase.loss(model, &samples[range], device),
+                )?;
                 match grads.as_mut() {
-                    Some(sum) => add_grads(&model, sum, micro_grads),
-                    None => grads = Some(micro_grads),
+                    Some(sum) => add_grads(&model, sum, micro_grads.grads),
+                    None => grads = Some(micro_grads.grads),
                 }
-                let mut values = vec![loss.total];
-                values.extend(loss.parts.iter().map(|(_, t)| t.clone()));
-                let values: Vec<f32> = Tensor::cat(values, 0)
-                    .into_data()
-                    .convert::<f32>()
-                    .try_to_vec::<f32>()
-                    .expect("f32 losses");
-                loss_sum += f64::from(values[0]);
-                for (i, (name, _)) in loss.parts.iter().enumerate() {
-                    match sums.iter_mut().find(|(n, _)| n == name) {
-                        Some((_, v)) => *v += f64::from(values[i + 1]),
-                        None => sums.push((name, f64::from(values[i + 1]))),
+                loss_sum += micro_grads.loss;
+                for (name, value) in micro_grads.parts {
+                    match sums.iter_mut().find(|(n, _)| *n == name) {
+                        Some((_, v)) => *v += value,
+                        None => sums.push((name, value)),
                     }
                 }
             }
