@@ -210,7 +210,6 @@ pub fn scorer(args: ScorerBench) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The interpreter of `scripts/setup-torch.sh`'s environment, when it exists.
 /// `args` with `.venv-torch/bin/python` as the interpreter where none is named and
 /// `scripts/setup-torch.sh` has made it.
 fn with_torch_python(args: &ReferenceArgs) -> ReferenceArgs {

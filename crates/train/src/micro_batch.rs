@@ -92,17 +92,21 @@ where
     M: Module + Send,
     E: Send,
 {
-    let one = |model: &M, range: Range<usize>| -> Result<(GradientsParams, Vec<f64>, Vec<&'static str>), E> {
+    let one = |model: &M, range: Range<usize>| -> Result<MicroBatchGradients, E> {
         let share = range.len() as f64 / samples.max(1) as f64;
         let part = loss(model, range)?;
         let mut values = vec![part.total.clone()];
         values.extend(part.parts.iter().map(|(_, t)| t.clone()));
-        let names = part.parts.iter().map(|&(name, _)| name).collect();
         let grads = GradientsParams::from_grads(part.total.mul_scalar(scale * share).backward(), model);
         // One transfer per part for every logged number.
         let values: Vec<f32> =
             Tensor::cat(values, 0).into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 losses");
-        Ok((grads, values.into_iter().map(|v| f64::from(v) * share).collect(), names))
+        let weighted = |i: usize| f64::from(values[i]) * share;
+        Ok(MicroBatchGradients {
+            grads,
+            loss: weighted(0),
+            parts: part.parts.iter().enumerate().map(|(i, &(name, _))| (name, weighted(i + 1))).collect(),
+        })
     };
     let ranges = ranges(samples, parts);
     let results: Vec<_> = if ranges.len() == 1 {
@@ -126,27 +130,17 @@ where
                 .collect()
         })
     };
-    let mut summed: Option<MicroBatchGradients> = None;
-    for result in results {
-        let (grads, values, names) = result?;
-        match summed.as_mut() {
-            None => {
-                summed = Some(MicroBatchGradients {
-                    grads,
-                    loss: values[0],
-                    parts: names.into_iter().zip(values[1..].iter().copied()).collect(),
-                });
-            }
-            Some(sum) => {
-                add_grads(model, &mut sum.grads, grads);
-                sum.loss += values[0];
-                for ((_, total), value) in sum.parts.iter_mut().zip(&values[1..]) {
-                    *total += value;
-                }
-            }
+    let mut results = results.into_iter();
+    let mut sum = results.next().expect("at least one part")?;
+    for part in results {
+        let part = part?;
+        add_grads(model, &mut sum.grads, part.grads);
+        sum.loss += part.loss;
+        for ((_, total), (_, value)) in sum.parts.iter_mut().zip(part.parts) {
+            *total += value;
         }
     }
-    Ok(summed.expect("at least one part"))
+    Ok(sum)
 }
 
 #[cfg(test)]
