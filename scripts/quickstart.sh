@@ -20,12 +20,14 @@ bin=${CARGO_TARGET_DIR:-target}/release/sparkvla
 rm -rf "$run"
 mkdir -p "$run"
 elapsed "collecting"
-# 120 + 120 training episodes: the planner copies the instruction's names into its commands
-# only with this much (greedy exact match on val 77–82 % after 600–800 steps, against 61 %
-# from 40 + 40, where longer training overfits). Three times the samples need three times
-# the selector steps (held-out Stop Acc. 72.8 % after 1,000, 82.4 % at step 1,500 of 3,000).
-"$bin" collect --split train --kind demo --episodes 120 --out "$run/demos"
-"$bin" collect --split train --kind rollout --episodes 120 --out "$run/rollouts"
+# 240 + 240 training episodes: the planner copies the instruction's names into its commands
+# and reads the scene only with this much. Its greedy commands on val: 96.4 % exact after
+# 500–800 steps, against 89.3 % from 120 + 120 (on the same pretrained weights), where it
+# had learnt its training segments by heart (training loss 0.003) by step 600; 61 % from
+# 40 + 40. The selector's 3,000 steps stay: held-out Stop Acc. rose from 72.8 % after 1,000
+# to 82.4 % at step 1,500 of 3,000 on 120 + 120.
+"$bin" collect --split train --kind demo --episodes 240 --out "$run/demos"
+"$bin" collect --split train --kind rollout --episodes 240 --out "$run/rollouts"
 "$bin" collect --split val --kind demo --episodes 8 --out "$run/demos-val"
 "$bin" collect --split val --kind rollout --episodes 8 --out "$run/rollouts-val"
 # The suite's labels keep 20 decision frames after a boundary, not the paper's 80 (chosen on val;
