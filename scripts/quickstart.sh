@@ -25,13 +25,16 @@ elapsed "collecting"
 # 500–800 steps, against 89.3 % from 120 + 120 (on the same pretrained weights), where it
 # had learnt its training segments by heart (training loss 0.003) by step 600; 61 % from
 # 40 + 40. The selector's 3,000 steps stay: held-out Stop Acc. rose from 72.8 % after 1,000
-# to 82.4 % at step 1,500 of 3,000 on 120 + 120.
-"$bin" collect --split train --kind demo --episodes 240 --out "$run/demos"
-"$bin" collect --split train --kind rollout --episodes 240 --out "$run/rollouts"
+# to 82.4 % at step 1,500 of 3,000 on 120 + 120. With chance 0.3 each, an episode starts
+# after its first subtask (as under Dyn. Obs., where the planner otherwise writes the second
+# command first) and has objects moved under it (as under Dyn. Rand.): selector SR on val
+# 68.3 → 78.3 % with the oracle's commands, 50.0 → 55.0 % with the trained planner.
+"$bin" collect --split train --kind demo --episodes 240 --perturbed 0.3 --out "$run/demos"
+"$bin" collect --split train --kind rollout --episodes 240 --perturbed 0.3 --out "$run/rollouts"
 "$bin" collect --split val --kind demo --episodes 8 --out "$run/demos-val"
 "$bin" collect --split val --kind rollout --episodes 8 --out "$run/rollouts-val"
-# The suite's labels keep 20 decision frames after a boundary, not the paper's 80 (chosen on val;
-# configs/labels.robocerebra-mini.toml says why).
+# The suite's labels keep 20 decision frames after a boundary, not the paper's 80, and jitter
+# no boundary (both chosen on val; configs/labels.robocerebra-mini.toml says why).
 "$bin" labels build --dataset "$run/demos" --dataset "$run/rollouts" --out "$run/labels" \
     --config configs/labels.robocerebra-mini.toml
 "$bin" labels build --dataset "$run/demos-val" --dataset "$run/rollouts-val" --out "$run/labels-val" \

@@ -49,6 +49,11 @@ pub struct CollectArgs {
     /// in LeRobot's v3.0 video layout, instead of PNG images.
     #[arg(long, value_name = "CODEC", value_parser = crate::commands::video_codec)]
     video: Option<VideoCodec>,
+    /// Chance, per episode and perturbation, of recording it under the evaluation's
+    /// perturbations: the first subtask done before the recording starts (Dyn. Obs.) and an
+    /// object moved 10 steps into each subtask (Dyn. Rand.), drawn independently.
+    #[arg(long, value_name = "SHARE", default_value_t = 0.0)]
+    perturbed: f64,
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -79,6 +84,7 @@ pub fn run(args: CollectArgs) -> anyhow::Result<()> {
             Some(path) => LabelConfig::from_file(path)?,
             None => LabelConfig::default(),
         },
+        perturbed: args.perturbed,
     };
     let bar = progress::bar(args.episodes as u64, "collecting", "episodes");
     let summary = collect(&args.out, &options, &|| bar.inc(1))

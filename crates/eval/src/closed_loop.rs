@@ -131,8 +131,11 @@ pub fn run_episode(
     let task = condition.task(key.split, key.case);
     let seed = episode_seed(key);
     sim.reset(&task.layout);
-    if condition.skips_first_subtask() {
-        warm_start(sim, &task, config)?;
+    if condition.skips_first_subtask() && !warm_start(sim, &task, config) {
+        return Err(EvalError::Invalid(format!(
+            "dynamic observation: the scripted expert did not finish {:?} of case {:?} in {} steps",
+            task.subtasks[0], task.instruction, config.steps_per_subtask
+        )));
     }
     let noise = if policy.baseline == Baseline::Expert { ExecutorNoise::NONE } else { config.executor };
     let mut executor = ScriptedExecutor::new(noise, seed);
@@ -291,20 +294,18 @@ fn timed_scores(
     Ok(scores)
 }
 
-/// Dynamic observation: the scripted expert does the first subtask before the clock starts.
-fn warm_start(sim: &mut Sim, task: &Task, config: &SuiteConfig) -> Result<()> {
+/// Dynamic observation: the scripted expert does the first subtask before the clock starts;
+/// false if it did not finish it within the subtask's step budget.
+pub(crate) fn warm_start(sim: &mut Sim, task: &Task, config: &SuiteConfig) -> bool {
     let first = &task.subtasks[0];
     for _ in 0..config.steps_per_subtask {
         let world = sim.world();
         if first.done(&world) {
-            return Ok(());
+            return true;
         }
         sim.step(&skill::act(first, &world));
     }
-    Err(EvalError::Invalid(format!(
-        "dynamic observation: the scripted expert did not finish {first:?} of case {:?} in {} steps",
-        task.instruction, config.steps_per_subtask
-    )))
+    first.done(&sim.world())
 }
 
 /// The seed of one episode: its case, condition and rollout.

@@ -12,10 +12,19 @@
 //! own draws) proposes for each segment's command at every frame where that segment has
 //! decision samples under the given label configuration (`meta/proposals.parquet`): the
 //! chunks the selector scores in the loop, for `train.selector.chunk = "proposal"`.
+//!
+//! A share of the episodes (`CollectOptions::perturbed`) is recorded under the evaluation's
+//! perturbations, each drawn on its own per episode: the first subtask done before the
+//! recording starts (as under Dyn. Obs.; its segment is done at its onset), and an object
+//! moved 10 steps into each subtask (as under Dyn. Rand.), which the expert and the executor
+//! then work around. Without them the planner never sees a scene ahead of its history, nor
+//! the selector a scene changed under a chunk.
 
+use crate::closed_loop::warm_start;
+use crate::condition::{RANDOMIZATION_DELAY, Randomizer};
 use crate::config::SuiteConfig;
 use crate::error::{EvalError, Result};
-use crate::executor::{Executor, ScriptedExecutor};
+use crate::executor::{Executor, ScriptedExecutor, hold};
 use crate::rng::Rng;
 use crate::sim::{ACTION_DIM, Observation, STATE_DIM, Sim, World};
 use crate::skill;
@@ -53,6 +62,9 @@ pub struct CollectOptions {
     /// The labels these episodes will be built into: proposals are recorded for their
     /// horizon at their decision frames.
     pub labels: LabelConfig,
+    /// Chance, per episode and perturbation, that the episode is recorded under the
+    /// evaluation's warm start and under its dynamic randomization (0 for neither).
+    pub perturbed: f64,
 }
 
 /// What a collection wrote.
@@ -98,6 +110,9 @@ pub fn case_of(split: Split, i: usize) -> (Family, u64) {
 pub fn collect(out: &Path, options: &CollectOptions, progress: &(dyn Fn() + Sync)) -> Result<CollectSummary> {
     if options.episodes == 0 {
         return Err(EvalError::Invalid("--episodes must be at least 1".into()));
+    }
+    if !(0.0..=1.0).contains(&options.perturbed) {
+        return Err(EvalError::Invalid(format!("--perturbed must be in [0, 1], not {}", options.perturbed)));
     }
     let mut writer = DatasetWriter::create(out, dataset_spec(options.image_size, options.video))?;
     let mut summary = CollectSummary {
@@ -244,6 +259,20 @@ fn record(sim: &mut Sim, options: &CollectOptions, i: usize) -> Result<Option<Ep
     let (family, seed) = case_of(options.split, i);
     let task = Task::generate(family, seed);
     sim.reset(&task.layout);
+    let mut perturbations = Rng::stream(seed, 2);
+    let warm = perturbations.chance(options.perturbed);
+    let mut randomizer = perturbations.chance(options.perturbed).then(|| Randomizer::new(seed));
+    if warm && !warm_start(sim, &task, &options.suite) {
+        return Ok(None);
+    }
+    // Once per subtask, `RANDOMIZATION_DELAY` frames after its onset.
+    let mut perturb = |sim: &mut Sim, k: usize, since_onset: i64, step: i64| {
+        if let Some(randomizer) = randomizer.as_mut()
+            && since_onset == RANDOMIZATION_DELAY as i64
+        {
+            randomizer.perturb(sim, task.subtasks[k].related_object(), step as usize, k);
+        }
+    };
     let horizon = options.suite.steps_per_subtask * task.subtasks.len();
     let mut recorder = Recorder::default();
     let mut segments = Vec::with_capacity(task.subtasks.len());
@@ -254,8 +283,10 @@ fn record(sim: &mut Sim, options: &CollectOptions, i: usize) -> Result<Option<Ep
     };
     match options.kind {
         RecordKind::Demo => {
-            for subtask in &task.subtasks {
+            for (k, subtask) in task.subtasks.iter().enumerate() {
                 let command = subtask.command();
+                // A subtask done before it starts (a warm start) has its boundary at its onset.
+                let done_at_onset = subtask.done(&sim.world()).then_some(onset);
                 // At least one frame per subtask, so consecutive segments never share an onset.
                 while recorder.len() == onset || !subtask.done(&sim.world()) {
                     if recorder.len() as usize >= horizon {
@@ -263,13 +294,17 @@ fn record(sim: &mut Sim, options: &CollectOptions, i: usize) -> Result<Option<Ep
                     }
                     let observation = sim.observe()?;
                     let world = sim.world();
-                    let action = skill::act(subtask, &world);
-                    let running = Running { command: &command, onset, tau: None };
+                    // Nothing is left to do for a subtask already done.
+                    let action =
+                        if done_at_onset.is_some() { hold(&world) } else { skill::act(subtask, &world) };
+                    let running = Running { command: &command, onset, tau: done_at_onset };
                     proposer.propose(&mut recorder, &segments, Some(running), &observation, &world);
                     recorder.frame(&observation, &world, &action)?;
                     sim.step(&action);
+                    perturb(sim, k, recorder.len() - onset, recorder.len());
                 }
-                segments.push(SegmentSpec { command, onset, tau: Some(recorder.len()) });
+                let tau = done_at_onset.unwrap_or(recorder.len());
+                segments.push(SegmentSpec { command, onset, tau: Some(tau) });
                 onset = recorder.len();
             }
         }
@@ -278,7 +313,7 @@ fn record(sim: &mut Sim, options: &CollectOptions, i: usize) -> Result<Option<Ep
             let config = &options.suite.rollout;
             let prefix = config.prefixes[rng.index(config.prefixes.len())];
             let mut executor = ScriptedExecutor::new(options.suite.executor, seed ^ 0x7011);
-            for subtask in &task.subtasks {
+            for (k, subtask) in task.subtasks.iter().enumerate() {
                 let command = subtask.command();
                 let mut tau = None;
                 loop {
@@ -305,6 +340,7 @@ fn record(sim: &mut Sim, options: &CollectOptions, i: usize) -> Result<Option<Ep
                         proposer.propose(&mut recorder, &segments, Some(running), &observation, &world);
                         recorder.frame(&observation, &world, action)?;
                         sim.step(action);
+                        perturb(sim, k, recorder.len() - onset, recorder.len());
                         if recorder.len() as usize >= horizon {
                             break;
                         }

@@ -6,11 +6,11 @@ use sparkvla_data::SampleId;
 use sparkvla_data::labels::{LabelBuilder, LabelConfig, LabelSet};
 use sparkvla_data::loader::{ChunkSource, DecisionLoader, LoaderConfig};
 use sparkvla_eval::closed_loop::{Baseline, PlannerChoice, Policy, run_episode};
-use sparkvla_eval::collect::{CollectOptions, collect};
+use sparkvla_eval::collect::{CollectOptions, CollectSummary, collect};
 use sparkvla_eval::condition::{Condition, RANDOMIZATION_DELAY, RANDOMIZATION_SHIFT};
 use sparkvla_eval::config::SuiteConfig;
 use sparkvla_eval::results::EpisodeKey;
-use sparkvla_eval::scene;
+use sparkvla_eval::scene::{self, OBJECTS};
 use sparkvla_eval::sim::{Grip, Sim};
 use sparkvla_eval::skill;
 use sparkvla_eval::task::{Family, Split, Subtask, Task, is_hidden};
@@ -154,6 +154,7 @@ fn collected_demonstrations_mark_each_goal_and_rollouts_include_mistakes() {
         workers: 2,
         suite: SuiteConfig::default(),
         labels: LabelConfig::default(),
+        perturbed: 0.0,
     };
     let summary = collect(&dir.path().join("demos"), &options, &|| {}).unwrap();
     assert_eq!(summary.episodes, 4);
@@ -215,6 +216,44 @@ fn collected_demonstrations_mark_each_goal_and_rollouts_include_mistakes() {
 }
 
 #[test]
+fn perturbed_collection_starts_after_the_first_subtask_and_moves_objects() {
+    let dir = tempfile::tempdir().unwrap();
+    let options = CollectOptions {
+        split: Split::Train,
+        kind: sparkvla_data::RecordKind::Demo,
+        episodes: 4,
+        image_size: 32,
+        video: None,
+        workers: 2,
+        suite: SuiteConfig::default(),
+        labels: LabelConfig::default(),
+        perturbed: 1.0,
+    };
+    let summary = collect(&dir.path().join("demos"), &options, &|| {}).unwrap();
+    assert_eq!(summary.segments_done, summary.segments, "the expert works around every perturbation");
+    let dataset = sparkvla_data::Dataset::open(dir.path().join("demos")).unwrap();
+    for episode in dataset.episodes() {
+        let first = &dataset.segments(episode.index)[0];
+        assert_eq!(first.tau.map(|t| t.get()), Some(first.onset.get()), "done before the recording starts");
+        // Dynamic randomization: some free object jumps in y between two frames (by 0.15 m, unless at the workspace edge).
+        let frames = dataset.read_episode(episode.index).unwrap();
+        let d = frames.environment_dim;
+        let jumps = (1..frames.len()).any(|t| {
+            (0..OBJECTS.len()).any(|o| {
+                let y = |t: usize| frames.environment[t * d + 3 * o + 1];
+                (y(t) - y(t - 1)).abs() > 0.05
+            })
+        });
+        assert!(jumps, "episode {:?} moves no object", episode.index);
+    }
+    let again = collect(&dir.path().join("again"), &options, &|| {}).unwrap();
+    assert_eq!(again, CollectSummary { root: dir.path().join("again"), ..summary }, "reproducible");
+    let mut bad = options.clone();
+    bad.perturbed = 1.5;
+    assert!(collect(&dir.path().join("bad"), &bad, &|| {}).unwrap_err().to_string().contains("--perturbed"));
+}
+
+#[test]
 fn cameras_collected_as_video_decode_close_to_the_same_episodes_collected_as_png() {
     use sparkvla_data::camera::CameraStorage;
     use sparkvla_data::video::VideoCodec;
@@ -228,6 +267,7 @@ fn cameras_collected_as_video_decode_close_to_the_same_episodes_collected_as_png
         workers: 2,
         suite: SuiteConfig::default(),
         labels: LabelConfig::default(),
+        perturbed: 0.0,
     };
     collect(&dir.path().join("png"), &options, &|| {}).unwrap();
     for codec in [VideoCodec::Av1, VideoCodec::H264] {

@@ -142,10 +142,11 @@ mod tests {
     }
 
     #[test]
-    fn the_suite_config_differs_from_the_paper_only_after_the_boundary() {
+    fn the_suite_config_differs_from_the_paper_only_around_the_boundary() {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/labels.robocerebra-mini.toml");
         let suite = LabelConfig::from_file(&path).unwrap();
-        assert_eq!(suite, LabelConfig { post_boundary_frames: 20, ..LabelConfig::default() });
+        let expected = LabelConfig { post_boundary_frames: 20, boundary_jitter: 0, ..LabelConfig::default() };
+        assert_eq!(suite, expected);
     }
 
     #[test]
