@@ -19,6 +19,21 @@ fn policy(baseline: Baseline) -> Policy {
     Policy { baseline, planner: PlannerChoice::Oracle, models: None, horizon: 50 }
 }
 
+/// Unperturbed demonstrations of `train` cases, on two workers.
+fn demos(episodes: usize, image_size: u32) -> CollectOptions {
+    CollectOptions {
+        split: Split::Train,
+        kind: sparkvla_data::RecordKind::Demo,
+        episodes,
+        image_size,
+        video: None,
+        workers: 2,
+        suite: SuiteConfig::default(),
+        labels: LabelConfig::default(),
+        perturbed: 0.0,
+    }
+}
+
 fn key(condition: Condition, case: usize) -> EpisodeKey {
     EpisodeKey { condition, case, rollout: 0, split: Split::Test }
 }
@@ -145,17 +160,7 @@ fn dynamic_observation_starts_with_the_first_subtask_done_and_memory_cases_hide_
 #[test]
 fn collected_demonstrations_mark_each_goal_and_rollouts_include_mistakes() {
     let dir = tempfile::tempdir().unwrap();
-    let mut options = CollectOptions {
-        split: Split::Train,
-        kind: sparkvla_data::RecordKind::Demo,
-        episodes: 4,
-        image_size: 32,
-        video: None,
-        workers: 2,
-        suite: SuiteConfig::default(),
-        labels: LabelConfig::default(),
-        perturbed: 0.0,
-    };
+    let mut options = demos(4, 32);
     let summary = collect(&dir.path().join("demos"), &options, &|| {}).unwrap();
     assert_eq!(summary.episodes, 4);
     assert_eq!(summary.segments_done, summary.segments, "demonstrations complete every subtask");
@@ -218,17 +223,7 @@ fn collected_demonstrations_mark_each_goal_and_rollouts_include_mistakes() {
 #[test]
 fn perturbed_collection_starts_after_the_first_subtask_and_moves_objects() {
     let dir = tempfile::tempdir().unwrap();
-    let options = CollectOptions {
-        split: Split::Train,
-        kind: sparkvla_data::RecordKind::Demo,
-        episodes: 4,
-        image_size: 32,
-        video: None,
-        workers: 2,
-        suite: SuiteConfig::default(),
-        labels: LabelConfig::default(),
-        perturbed: 1.0,
-    };
+    let options = CollectOptions { perturbed: 1.0, ..demos(4, 32) };
     let summary = collect(&dir.path().join("demos"), &options, &|| {}).unwrap();
     assert_eq!(summary.segments_done, summary.segments, "the expert works around every perturbation");
     let dataset = sparkvla_data::Dataset::open(dir.path().join("demos")).unwrap();
@@ -258,17 +253,7 @@ fn cameras_collected_as_video_decode_close_to_the_same_episodes_collected_as_png
     use sparkvla_data::camera::CameraStorage;
     use sparkvla_data::video::VideoCodec;
     let dir = tempfile::tempdir().unwrap();
-    let mut options = CollectOptions {
-        split: Split::Train,
-        kind: sparkvla_data::RecordKind::Demo,
-        episodes: 2,
-        image_size: 64,
-        video: None,
-        workers: 2,
-        suite: SuiteConfig::default(),
-        labels: LabelConfig::default(),
-        perturbed: 0.0,
-    };
+    let mut options = demos(2, 64);
     collect(&dir.path().join("png"), &options, &|| {}).unwrap();
     for codec in [VideoCodec::Av1, VideoCodec::H264] {
         options.video = Some(codec);
