@@ -78,7 +78,7 @@ impl Default for SuiteConfig {
         Self {
             steps_per_subtask: 150,
             settle_frames: 5,
-            max_prefix: 30,
+            max_prefix: 20,
             executor: ExecutorNoise { perception: 0.003, bias: 0.06, walk: 0.02 },
             stop: StopConfig {
                 confirmations: 2,
