@@ -230,7 +230,8 @@ fn perturbed_collection_starts_after_the_first_subtask_and_moves_objects() {
     for episode in dataset.episodes() {
         let first = &dataset.segments(episode.index)[0];
         assert_eq!(first.tau.map(|t| t.get()), Some(first.onset.get()), "done before the recording starts");
-        // Dynamic randomization: some free object jumps in y between two frames (by 0.15 m, unless at the workspace edge).
+        // Dynamic randomization: some free object jumps in y between two frames (by 0.15 m,
+        // unless at the workspace edge).
         let frames = dataset.read_episode(episode.index).unwrap();
         let d = frames.environment_dim;
         let jumps = (1..frames.len()).any(|t| {
