@@ -47,6 +47,8 @@ elapsed "pretraining, then training the planner and the selector"
 # recorded and proposed chunks at even odds: on recorded chunks alone it learns that the
 # next subtask's motion means STOP, never shown in the loop, and keeps going after goals
 # (closed-loop stop accuracy 55 → 93 % on val). README: "Pretraining longer, mixed chunks".
+# The selector (and the stop head) train their copy of the vision tower: configs/mini.toml
+# says why.
 "$bin" train --config configs/mini.toml --set data.labels="$run/labels" --set data.validation="$run/labels-val" \
     --set train.run_dir="$run/train" --set train.pretrain.environment_weight=1 \
     --set train.pretrain.steps=900 --set train.pretrain.warmup=90 \

@@ -703,7 +703,7 @@ mod tests {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/mini.toml");
         // Gradients are only required on an autodiff device, as in training.
         let device = Device::flex().autodiff();
-        let frozen = RunConfig::load(&path, &[]).unwrap();
+        let frozen = RunConfig::load(&path, &["train.selector.vision=frozen".into()]).unwrap();
         let trained = RunConfig::load(&path, &["train.selector.vision=trained".into()]).unwrap();
         // Separate planners: lazily initialised parameters share their gradient setting
         // with the clones `from_planner` takes.
