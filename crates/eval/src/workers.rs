@@ -20,37 +20,94 @@ where
     let workers = workers.clamp(1, jobs.len().max(1));
     std::thread::scope(|scope| {
         let (sender, receiver) = mpsc::channel::<Result<(usize, T)>>();
-        for _ in 0..workers {
-            let sender = sender.clone();
-            let (next, init, job) = (&next, &init, &job);
-            scope.spawn(move || {
-                let (mut sim, mut state) = match init() {
-                    Ok(made) => made,
-                    Err(e) => {
-                        let _ = sender.send(Err(e));
-                        return;
+        let threads: Vec<_> = (0..workers)
+            .map(|_| {
+                let sender = sender.clone();
+                let (next, init, job) = (&next, &init, &job);
+                scope.spawn(move || {
+                    let (mut sim, mut state) = match init() {
+                        Ok(made) => made,
+                        Err(e) => {
+                            let _ = sender.send(Err(e));
+                            return;
+                        }
+                    };
+                    loop {
+                        let n = next.fetch_add(1, Ordering::Relaxed);
+                        let Some(&i) = jobs.get(n) else { break };
+                        if sender.send(Ok((i, job(&mut sim, &mut state, i)))).is_err() {
+                            break;
+                        }
                     }
-                };
-                loop {
-                    let n = next.fetch_add(1, Ordering::Relaxed);
-                    let Some(&i) = jobs.get(n) else { break };
-                    if sender.send(Ok((i, job(&mut sim, &mut state, i)))).is_err() {
-                        break;
-                    }
-                }
-            });
-        }
+                })
+            })
+            .collect();
         drop(sender);
+        let mut outcome = Ok(());
         for message in receiver {
-            match message.and_then(|(i, result)| done(i, result)) {
-                Ok(()) => {}
-                Err(e) => {
-                    // Stop handing out work; running episodes finish and are dropped.
-                    next.store(usize::MAX / 2, Ordering::Relaxed);
-                    return Err(e);
-                }
+            if let Err(e) = message.and_then(|(i, result)| done(i, result)) {
+                // Stop handing out work; running episodes finish and are dropped.
+                next.store(usize::MAX / 2, Ordering::Relaxed);
+                outcome = Err(e);
+                break;
             }
         }
-        Ok(())
+        // The scope alone waits for each worker's closure, not for its thread: the thread's
+        // local destructors (EGL's and glvnd's per-thread state among them) would still be
+        // running while this process goes on to exit, and glibc's heap checks caught the two
+        // freeing the same state ("double free or corruption"). Joining waits for them.
+        for thread in threads {
+            if let Err(panic) = thread.join() {
+                std::panic::resume_unwind(panic);
+            }
+        }
+        outcome
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::atomic::AtomicBool;
+    use std::time::Duration;
+
+    static THREAD_STATE_FREED: AtomicBool = AtomicBool::new(false);
+
+    /// Per-thread state with a slow destructor, as a GL driver's is.
+    struct SlowThreadState;
+
+    impl Drop for SlowThreadState {
+        fn drop(&mut self) {
+            std::thread::sleep(Duration::from_millis(200));
+            THREAD_STATE_FREED.store(true, Ordering::SeqCst);
+        }
+    }
+
+    thread_local! {
+        static STATE: SlowThreadState = const { SlowThreadState };
+    }
+
+    #[test]
+    fn a_run_returns_after_its_threads_have_ended_not_only_their_work() {
+        let mut results = Vec::new();
+        run(
+            &[0, 1],
+            1,
+            || {
+                STATE.with(|_| {});
+                Ok((Sim::new(16, false)?, ()))
+            },
+            |_, _, i| i,
+            |_, i| {
+                results.push(i);
+                Ok(())
+            },
+        )
+        .unwrap();
+        assert_eq!(results, [0, 1]);
+        assert!(
+            THREAD_STATE_FREED.load(Ordering::SeqCst),
+            "the worker's thread-local destructors were still running when the run returned"
+        );
+    }
 }
