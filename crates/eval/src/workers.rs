@@ -53,9 +53,9 @@ where
             }
         }
         // The scope alone waits for each worker's closure, not for its thread: the thread's
-        // local destructors (EGL's and glvnd's per-thread state among them) would still be
-        // running while this process goes on to exit, and glibc's heap checks caught the two
-        // freeing the same state ("double free or corruption"). Joining waits for them.
+        // local destructors (EGL's and glvnd's per-thread state among them) could still be
+        // running while this process went on to exit, which sometimes aborted with glibc's
+        // "double free or corruption" and stopped once the threads were joined.
         for thread in threads {
             if let Err(panic) = thread.join() {
                 std::panic::resume_unwind(panic);
