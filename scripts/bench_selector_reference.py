@@ -11,9 +11,13 @@ shared by the query heads, GeGLU with tanh GELU, LoRA on every projection merged
 the anchor (MLP_anchor over the pool, then the current anchor attending to the pool's valid
 entries) and the scorer (LayerNorm eps 1e-5, invalid keys hidden, actions past the end
 zeroed). The selector's own heads use the exact (erf) GELU. What is frozen in the bench is
-frozen here (`requires_grad` False, left out of AdamW): the vision tower, the embedding, the
-final norm and every base tensor of the context layers, their norms included. A step is
-forward, loss = mean(score²), backward and AdamW (lr 1e-4, eps 1e-8, weight decay 0.01).
+frozen here (`requires_grad` False, left out of AdamW): the embedding, the final norm and
+every base tensor of the context layers, their norms included, and the vision tower unless
+`--vision trained` (the mini preset's `train.selector.vision`). A step is forward, the
+stop-aware loss of Algorithm 3 (`crates/train/src/loss.rs`, λ_stop = 1) on the batch's
+targets, backward and AdamW (lr 1e-4, eps 1e-8, weight decay 0.01). With `--parts N` the
+loss is that of burn's micro-batch parts: the batch's rows split into N contiguous runs, each
+run's loss weighted by its share of the rows (the forward pass still takes the whole batch).
 
 Prints one JSON line last: samples_per_s, step_s, params (all, frozen included), trainable,
 torch version, threads, and with --inputs the loss of the first step before any update.
@@ -30,8 +34,9 @@ Parity (`--weights W --inputs I`, both safetensors):
 
   I holds the batch: `images` f32 [b, cameras, 3, S, S] in [-1, 1], `state` f32 [b, d_s],
   `command_ids` i64 [b, L] right-padded, `command_lengths` i64 [b], `actions` f32 [b, H, d_a],
-  `valid` bool [b, H + 1], `pool` f32 [b, k, d] (planner states the anchor is pooled from) and
-  `pool_lengths` i64 [b].
+  `valid` bool [b, H + 1], `pool` f32 [b, k, d] (planner states the anchor is pooled from),
+  `pool_lengths` i64 [b], and the loss's targets: `rho` i64 [b, H + 1], `y_stop`, `w_rank`
+  and `w_stop` f32 [b].
 
 `--bundle POLICY` instead reads a policy bundle with trainable selector weights as the Rust
 side builds it (the planner's tower and first context layers, the selector's own tensors on
@@ -352,7 +357,8 @@ class Selector(nn.Module):
         super().__init__()
         self.vision, self.anchor, self.pruning = Vision(a), Anchor(a), Pruning(a)
         self.context, self.scorer = Context(a), Scorer(a)
-        for frozen in (self.vision, self.context.backbone):
+        frozen_parts = (self.context.backbone,) if a.vision == "trained" else (self.vision, self.context.backbone)
+        for frozen in frozen_parts:
             for name, p in frozen.named_parameters():
                 if not name.endswith(("lora_a", "lora_b")):
                     p.requires_grad_(False)
@@ -435,6 +441,38 @@ def bundle_tensors(bundle, context_layers):
     return tensors
 
 
+def algorithm_3(s, rho, valid, y_stop, w_rank, w_stop, lambda_stop=1.0):
+    """The stop-aware loss on scores `[b, H + 1]` (STOP first), batched as burn computes it."""
+    c = s.shape[1]
+    upper = torch.ones(c, c, dtype=torch.bool).triu(1)
+    pairs = upper & valid[:, :, None] & valid[:, None, :] & (rho[:, :, None] != rho[:, None, :])
+    y = (rho[:, :, None] > rho[:, None, :]).float()
+    terms = F.binary_cross_entropy_with_logits(s[:, :, None] - s[:, None, :], y, reduction="none")
+    weight = w_rank[:, None, None] * pairs
+    rank = torch.where(pairs, terms, 0.0).mul(weight).sum() / weight.sum().clamp(min=1.0)
+    u = s[:, 0] - torch.logsumexp(s[:, 1:].masked_fill(~valid[:, 1:], float("-inf")), 1)
+    stop_terms = F.binary_cross_entropy_with_logits(u, y_stop, reduction="none")
+    stop = (stop_terms * w_stop).sum() / w_stop.sum().clamp(min=1.0)
+    return rank + lambda_stop * stop
+
+
+def parts_loss(scores, batch, parts):
+    """burn's micro-batch loss: each contiguous run of rows weighted by its share."""
+    b = scores.shape[0]
+    parts = max(1, min(parts, b))
+    base, extra = divmod(b, parts)
+    total, start = 0.0, 0
+    for i in range(parts):
+        rows = slice(start, start + base + (i < extra))
+        start = rows.stop
+        part = algorithm_3(
+            scores[rows], batch["rho"][rows], batch["valid"][rows],
+            batch["y_stop"][rows], batch["w_rank"][rows], batch["w_stop"][rows],
+        )
+        total = total + part * ((rows.stop - rows.start) / b)
+    return total
+
+
 def random_batch(a):
     b, h = a.batch, a.horizon
     lengths = torch.tensor([4 + i % 3 for i in range(b)])
@@ -444,7 +482,13 @@ def random_batch(a):
     valid = torch.ones(b, h + 1, dtype=torch.bool)
     valid[0, h // 2 + 1:] = False  # one row runs past its episode end, as the bench's
     uniform = lambda *shape: torch.rand(*shape) * 2 - 1
+    rho = torch.randint(0, 4, (b, h + 1))
+    rows = torch.arange(b)
     return {
+        "rho": rho,
+        "y_stop": (rows % 2).float(),
+        "w_rank": 1.0 + 0.5 * (rows % 3).float(),
+        "w_stop": 1.0 + 2.0 * (rows % 2).float(),
         "images": uniform(b, a.cameras, 3, a.image_size, a.image_size),
         "state": uniform(b, a.state_dim),
         "command_ids": ids,
@@ -460,21 +504,25 @@ def read_batch(path, a):
     from safetensors.torch import load_file
 
     raw = load_file(str(path))
-    expected = ["images", "state", "command_ids", "command_lengths", "actions", "valid", "pool", "pool_lengths"]
+    expected = [
+        "images", "state", "command_ids", "command_lengths", "actions", "valid", "pool", "pool_lengths",
+        "rho", "y_stop", "w_rank", "w_stop",
+    ]
     absent = [name for name in expected if name not in raw]
     if absent:
         raise SystemExit(f"{path}: no {', '.join(absent)}")
     batch = {name: raw[name] for name in expected}
-    for name in ("images", "state", "actions", "pool"):
+    for name in ("images", "state", "actions", "pool", "y_stop", "w_rank", "w_stop"):
         batch[name] = batch[name].float()
-    for name in ("command_ids", "command_lengths", "pool_lengths"):
+    for name in ("command_ids", "command_lengths", "pool_lengths", "rho"):
         batch[name] = batch[name].long()
     batch["valid"] = batch["valid"].bool()
     b = batch["images"].shape[0]
     want = {
         "images": (b, a.cameras, 3, a.image_size, a.image_size), "state": (b, a.state_dim),
         "actions": (b, a.horizon, a.action_dim), "valid": (b, a.horizon + 1),
-        "command_lengths": (b,), "pool_lengths": (b,),
+        "command_lengths": (b,), "pool_lengths": (b,), "rho": (b, a.horizon + 1),
+        "y_stop": (b,), "w_rank": (b,), "w_stop": (b,),
     }
     for name, shape in want.items():
         if tuple(batch[name].shape) != shape:
@@ -501,6 +549,9 @@ def main():
         ("scorer-eps", float, 1e-5), ("horizon", int, 50), ("action-dim", int, 7),
     ]:
         p.add_argument(f"--{name}", type=kind, default=default)
+    p.add_argument("--parts", type=int, default=1, help="burn's micro-batch parts the loss is split as")
+    p.add_argument("--vision", choices=("frozen", "trained"), default="trained",
+                   help="train.selector.vision (configs/mini.toml trains the tower)")
     p.add_argument("--weights", type=Path, help="the whole selector, burn paths and layout (see above)")
     p.add_argument("--inputs", type=Path, help="the batch (see above); reports its first-step loss")
     p.add_argument("--bundle", type=Path, help="a policy bundle with trainable selector weights")
@@ -528,7 +579,7 @@ def main():
 
     def step():
         optim.zero_grad(set_to_none=True)
-        loss = model(batch).square().mean()
+        loss = parts_loss(model(batch), batch, a.parts)
         loss.backward()
         optim.step()
         return loss.detach()
@@ -536,7 +587,7 @@ def main():
     first = None
     if a.inputs and a.warmup == 0:
         with torch.no_grad():
-            first = model(batch).square().mean()
+            first = parts_loss(model(batch), batch, a.parts)
     for i in range(a.warmup):
         loss = step()
         if i == 0:

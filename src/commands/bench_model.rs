@@ -15,8 +15,11 @@ use serde::Deserialize;
 use sparkvla_model::context::Commands;
 use sparkvla_model::device::DeviceKind;
 use sparkvla_model::selector::SelectorConfig;
+use sparkvla_model::selector::SelectorVision;
 use sparkvla_model::weights::save_module;
 use sparkvla_model::{ModelPreset, SelectorInput};
+use sparkvla_train::RunConfig;
+use sparkvla_train::loss::{SelectorTargets, selector_loss};
 use sparkvla_train::micro_batch::{self, StepLoss};
 use sparkvla_train::optim::adamw;
 
@@ -71,8 +74,20 @@ pub struct SelectorBench {
     /// per core on flex, one elsewhere (as configs/mini.toml).
     #[arg(long, default_value_t = 0)]
     parts: usize,
+    /// Whether the step trains the vision tower or keeps it frozen
+    /// (`train.selector.vision`); by default what the preset file says (configs/mini.toml
+    /// trains it, configs/paper.toml keeps it frozen).
+    #[arg(long, value_enum)]
+    vision: Option<VisionChoice>,
     #[command(flatten)]
     reference: ReferenceArgs,
+}
+
+/// `train.selector.vision` as a flag.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+enum VisionChoice {
+    Frozen,
+    Trained,
 }
 
 fn load_preset(name: &str) -> anyhow::Result<ModelPreset> {
@@ -97,8 +112,59 @@ fn uniform<const D: usize>(shape: [usize; D], seed: u64, device: &Device) -> Ten
 
 /// Validity with the first row running past its episode end half-way, as the reference.
 fn validity(batch: usize, horizon: usize, device: &Device) -> Tensor<2, Bool> {
-    let valid = (0..batch).flat_map(|row| (0..=horizon).map(move |n| row != 0 || n <= horizon / 2)).collect();
-    Tensor::from_data(TensorData::new(valid, [batch, horizon + 1]), device)
+    Tensor::from_data(TensorData::new(validity_rows(batch, horizon), [batch, horizon + 1]), device)
+}
+
+fn validity_rows(batch: usize, horizon: usize) -> Vec<bool> {
+    (0..batch).flat_map(|row| (0..=horizon).map(move |n| row != 0 || n <= horizon / 2)).collect()
+}
+
+/// Algorithm 3 targets for the bench's batch, kept on the host so that each part of a
+/// step takes its rows: priorities that rise to a peak prefix and fall after it, half the
+/// rows labelled STOP (STOP ranked first there, last elsewhere), and unequal weights.
+struct BenchTargets {
+    candidates: usize,
+    rho: Vec<i64>,
+    valid: Vec<bool>,
+    y_stop: Vec<f32>,
+    w_rank: Vec<f32>,
+    w_stop: Vec<f32>,
+}
+
+impl BenchTargets {
+    fn new(batch: usize, horizon: usize) -> Self {
+        let candidates = horizon + 1;
+        let mut rho = Vec::with_capacity(batch * candidates);
+        for row in 0..batch {
+            let stop = row % 2 == 1;
+            let peak = 1 + (7 * row) % horizon;
+            rho.push(if stop { horizon as i64 } else { 0 });
+            rho.extend((1..=horizon).map(|n| (horizon - n.abs_diff(peak)) as i64 / 4));
+        }
+        Self {
+            candidates,
+            rho,
+            valid: validity_rows(batch, horizon),
+            y_stop: (0..batch).map(|row| (row % 2) as f32).collect(),
+            w_rank: (0..batch).map(|row| 1.0 + 0.5 * (row % 3) as f32).collect(),
+            w_stop: (0..batch).map(|row| if row % 2 == 1 { 3.0 } else { 1.0 }).collect(),
+        }
+    }
+
+    /// The targets of `rows`.
+    fn tensors(&self, rows: std::ops::Range<usize>, device: &Device) -> SelectorTargets {
+        let (b, c) = (rows.len(), self.candidates);
+        let cells = rows.start * c..rows.end * c;
+        let row_values =
+            |values: &[f32]| Tensor::from_data(TensorData::new(values[rows.clone()].to_vec(), [b]), device);
+        SelectorTargets {
+            rho: Tensor::from_data(TensorData::new(self.rho[cells.clone()].to_vec(), [b, c]), device),
+            valid: Tensor::from_data(TensorData::new(self.valid[cells].to_vec(), [b, c]), device),
+            y_stop: row_values(&self.y_stop),
+            w_rank: row_values(&self.w_rank),
+            w_stop: row_values(&self.w_stop),
+        }
+    }
 }
 
 #[derive(Debug, Deserialize)]
@@ -284,6 +350,7 @@ fn write_batch(
     decisions: &Decisions,
     pool: &Tensor<3>,
     pool_lengths: &[usize],
+    targets: &BenchTargets,
 ) -> anyhow::Result<()> {
     use safetensors::Dtype;
     let floats = |data: TensorData| -> anyhow::Result<Vec<u8>> {
@@ -298,6 +365,7 @@ fn write_batch(
     };
     let counts =
         |values: &[usize]| -> Vec<u8> { values.iter().flat_map(|&v| (v as i64).to_le_bytes()).collect() };
+    let rows = |values: &[f32]| -> Vec<u8> { values.iter().flat_map(|v| v.to_le_bytes()).collect() };
     let b = pool_lengths.len();
     let ids = integers(decisions.commands.ids.to_data())?;
     // Through integers: GPU backends store booleans as integers, flex natively.
@@ -317,6 +385,15 @@ fn write_batch(
         ("valid", Dtype::BOOL, decisions.valid.dims().to_vec(), valid),
         ("pool", Dtype::F32, pool.dims().to_vec(), floats(pool.to_data())?),
         ("pool_lengths", Dtype::I64, vec![b], counts(pool_lengths)),
+        (
+            "rho",
+            Dtype::I64,
+            vec![b, targets.candidates],
+            targets.rho.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        ),
+        ("y_stop", Dtype::F32, vec![b], rows(&targets.y_stop)),
+        ("w_rank", Dtype::F32, vec![b], rows(&targets.w_rank)),
+        ("w_stop", Dtype::F32, vec![b], rows(&targets.w_stop)),
     ];
     let views = tensors
         .iter()
@@ -329,12 +406,34 @@ fn write_batch(
     safetensors::serialize_to_file(views, None, path).with_context(|| format!("writing {}", path.display()))
 }
 
+/// The bench's `train.selector.vision`: the flag, else the preset file's run config.
+fn selector_vision(args: &SelectorBench) -> anyhow::Result<SelectorVision> {
+    if let Some(choice) = args.vision {
+        return Ok(match choice {
+            VisionChoice::Frozen => SelectorVision::Frozen,
+            VisionChoice::Trained => SelectorVision::Trained,
+        });
+    }
+    let path = match args.preset.as_str() {
+        "mini" | "paper" => repo_file(&format!("configs/{}.toml", args.preset)),
+        other => PathBuf::from(other),
+    };
+    let run = RunConfig::load(&path, &[]).with_context(|| {
+        format!("{} holds no run config to take `train.selector.vision` from; give --vision", path.display())
+    })?;
+    Ok(run.train.selector.vision)
+}
+
 pub fn selector(args: SelectorBench) -> anyhow::Result<()> {
     let preset = load_preset(&args.preset)?;
     let config = preset.selector_config();
+    let vision = selector_vision(&args)?;
     let device = args.device.device()?.autodiff();
     let lora = config.lora.clone();
     let mut model = config.init(&device).with_lora(&lora);
+    if vision == SelectorVision::Trained {
+        model.vision = model.vision.set_require_grad(true);
+    }
     let mut optimizer = adamw(0.01);
     let (b, h) = (args.batch, config.horizon());
     let d = config.context.backbone.hidden_size;
@@ -353,10 +452,11 @@ pub fn selector(args: SelectorBench) -> anyhow::Result<()> {
         (decisions, uniform([b, 3, d], seed + 2, device))
     };
     println!(
-        "selector ({} preset): {} parameters ({} trainable), {} cameras of {image}², K {}, ℓ_m {}, device {}, {} threads",
+        "selector ({} preset): {} parameters ({} trainable, vision tower {}), {} cameras of {image}², K {}, ℓ_m {}, device {}, {} threads",
         preset.name,
         model.num_params(),
         trainable_params(&model),
+        if vision == SelectorVision::Trained { "trained" } else { "frozen" },
         config.cameras,
         config.pruning.tokens,
         config.context.layers,
@@ -365,6 +465,7 @@ pub fn selector(args: SelectorBench) -> anyhow::Result<()> {
     );
     let (decisions, pool) = input(b, 10, &device);
     let lengths: Vec<usize> = (0..b).map(|i| 1 + i % 3).collect();
+    let targets = BenchTargets::new(b, h);
     let trainable = trainable_params(&model);
     // The reference is handed these exact weights and this batch, before any update, so
     // that it can show it computes the same loss before its time is compared.
@@ -375,7 +476,7 @@ pub fn selector(args: SelectorBench) -> anyhow::Result<()> {
         let weights = dir.path().join("selector.safetensors");
         let batch = dir.path().join("batch.safetensors");
         save_module(&model, &weights).with_context(|| format!("writing {}", weights.display()))?;
-        write_batch(&batch, &decisions, &pool, &lengths)?;
+        write_batch(&batch, &decisions, &pool, &lengths, &targets)?;
         Some((dir, weights, batch))
     };
     let parts = micro_batch::parts(args.parts, args.device, b);
@@ -383,8 +484,9 @@ pub fn selector(args: SelectorBench) -> anyhow::Result<()> {
         let gradients = micro_batch::gradients(&model, b, parts, 1.0, |model, range| {
             let anchor =
                 model.anchor(pool.clone().narrow(0, range.start, range.len()), &lengths[range.clone()]);
-            let scores = model.forward(decisions.slice(range).input(&anchor)).scores;
-            Ok::<_, anyhow::Error>(StepLoss { total: scores.square().mean(), parts: Vec::new() })
+            let scores = model.forward(decisions.slice(range.clone()).input(&anchor)).scores;
+            let loss = selector_loss(scores, &targets.tensors(range, &device), 1.0);
+            Ok::<_, anyhow::Error>(StepLoss { total: loss.total, parts: Vec::new() })
         })?;
         model = optimizer.step(1e-4, model.clone(), gradients.grads);
         device.sync().context("device sync")?;
@@ -410,6 +512,8 @@ pub fn selector(args: SelectorBench) -> anyhow::Result<()> {
             ("--threads", rayon::current_num_threads().to_string()),
             ("--weights", weights.display().to_string()),
             ("--inputs", batch.display().to_string()),
+            ("--parts", parts.to_string()),
+            ("--vision", if vision == SelectorVision::Trained { "trained" } else { "frozen" }.to_string()),
         ]
         .into_iter()
         .chain(selector_shape_args(&config))
@@ -575,7 +679,7 @@ mod tests {
         let pool = uniform([2, 3, 5], 4, &device);
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("batch.safetensors");
-        write_batch(&path, &decisions, &pool, &[1, 3]).unwrap();
+        write_batch(&path, &decisions, &pool, &[1, 3], &BenchTargets::new(2, 3)).unwrap();
         let bytes = std::fs::read(&path).unwrap();
         let file = safetensors::SafeTensors::deserialize(&bytes).unwrap();
         let tensor = |name: &str| file.tensor(name).unwrap_or_else(|e| panic!("{name}: {e}"));
@@ -592,15 +696,46 @@ mod tests {
             ("valid", Dtype::BOOL, vec![2, 4]),
             ("pool", Dtype::F32, vec![2, 3, 5]),
             ("pool_lengths", Dtype::I64, vec![2]),
+            ("rho", Dtype::I64, vec![2, 4]),
+            ("y_stop", Dtype::F32, vec![2]),
+            ("w_rank", Dtype::F32, vec![2]),
+            ("w_stop", Dtype::F32, vec![2]),
         ] {
             assert_eq!((tensor(name).dtype(), tensor(name).shape().to_vec()), (dtype, shape), "{name}");
         }
-        assert_eq!(file.len(), 8);
+        assert_eq!(file.len(), 12);
+        // At H = 3 every prefix's priority rounds to 0; row 1 stops (STOP first), row 0 does not.
+        assert_eq!(int64("rho"), [0, 0, 0, 0, 3, 0, 0, 0]);
         assert_eq!(int64("command_ids")[..4], [4, 5, 6, 7]);
         assert_eq!((int64("command_lengths"), int64("pool_lengths")), (vec![3, 1], vec![1, 3]));
         // The first row runs past its episode end half-way (n ≤ 1 of H = 3).
         assert_eq!(tensor("valid").data(), [1, 1, 0, 0, 1, 1, 1, 1]);
         let first = f32::from_le_bytes(tensor("state").data()[..4].try_into().unwrap());
         assert_eq!(first, decisions.state.to_data().try_to_vec::<f32>().unwrap()[0]);
+    }
+
+    #[test]
+    fn the_bench_targets_rank_prefixes_and_stop_so_that_both_terms_of_the_loss_count() {
+        let (b, h) = (4, 50);
+        let targets = BenchTargets::new(b, h);
+        let device = DeviceKind::Flex.device().unwrap();
+        for row in 0..b {
+            let rho = &targets.rho[row * (h + 1)..(row + 1) * (h + 1)];
+            let (stop, prefixes) = (rho[0], &rho[1..]);
+            let (low, high) = (*prefixes.iter().min().unwrap(), *prefixes.iter().max().unwrap());
+            assert!(low < high, "row {row}: prefixes of equal priority make no pairs");
+            assert_eq!(
+                stop > high,
+                targets.y_stop[row] == 1.0,
+                "row {row}: STOP first exactly where it is the label"
+            );
+        }
+        let scores = uniform([b, h + 1], 5, &device);
+        let loss = selector_loss(scores, &targets.tensors(0..b, &device), 1.0);
+        let value = |t: Tensor<1>| t.into_scalar::<f32>();
+        assert!(value(loss.rank) > 0.1 && value(loss.stop) > 0.1);
+        let tail = targets.tensors(2..4, &device);
+        assert_eq!(tail.y_stop.into_data().try_to_vec::<f32>().unwrap(), [0.0, 1.0]);
+        assert_eq!(tail.rho.dims(), [2, h + 1]);
     }
 }

@@ -41,6 +41,26 @@ impl CameraImage {
         let fitted = fit(image, side, side);
         Self { camera: self.camera, height: side, width: side, rgb: fitted.into_raw() }
     }
+
+    /// The image translated by `(dx, dy)` pixels (positive: content moves right and down),
+    /// the uncovered border repeating the nearest edge pixel: a camera mounted slightly
+    /// off, for training augmentation.
+    pub fn shifted(&self, dx: i32, dy: i32) -> Self {
+        if dx == 0 && dy == 0 {
+            return self.clone();
+        }
+        let (w, h) = (self.width as i64, self.height as i64);
+        let mut rgb = Vec::with_capacity(self.rgb.len());
+        for y in 0..h {
+            let source_y = (y - i64::from(dy)).clamp(0, h - 1);
+            for x in 0..w {
+                let source_x = (x - i64::from(dx)).clamp(0, w - 1);
+                let at = ((source_y * w + source_x) * 3) as usize;
+                rgb.extend_from_slice(&self.rgb[at..at + 3]);
+            }
+        }
+        Self { camera: self.camera.clone(), height: self.height, width: self.width, rgb }
+    }
 }
 
 /// Resizes to `width × height` (bilinear); a frame already of that size is kept.
@@ -73,4 +93,32 @@ pub fn encode_png(width: u32, height: u32, rgb: &[u8]) -> Result<Vec<u8>, image:
     );
     image::ImageEncoder::write_image(encoder, rgb, width, height, image::ExtendedColorType::Rgb8)?;
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 3×2 image whose red channel numbers its pixels row-major.
+    fn numbered() -> CameraImage {
+        let rgb = (0..6u8).flat_map(|i| [i, 0, 255]).collect();
+        CameraImage { camera: "c".into(), height: 2, width: 3, rgb }
+    }
+
+    fn red(image: &CameraImage) -> Vec<u8> {
+        image.rgb.chunks(3).map(|p| p[0]).collect()
+    }
+
+    #[test]
+    fn a_shift_moves_the_content_and_repeats_the_edge_it_uncovers() {
+        let image = numbered();
+        assert_eq!(red(&image.shifted(0, 0)), [0, 1, 2, 3, 4, 5]);
+        assert_eq!(red(&image.shifted(1, 0)), [0, 0, 1, 3, 3, 4]);
+        assert_eq!(red(&image.shifted(-1, 0)), [1, 2, 2, 4, 5, 5]);
+        assert_eq!(red(&image.shifted(0, 1)), [0, 1, 2, 0, 1, 2]);
+        assert_eq!(red(&image.shifted(-2, -1)), [5, 5, 5, 5, 5, 5]);
+        let moved = image.shifted(1, 1);
+        assert_eq!((moved.width, moved.height, moved.camera.as_str()), (3, 2, "c"));
+        assert!(moved.rgb.chunks(3).all(|p| p[1] == 0 && p[2] == 255));
+    }
 }

@@ -10,7 +10,7 @@ pub use crate::camera::{CameraImage, decode_png, encode_png};
 use crate::error::{DataError, Origin, Result, collect_in_order};
 use crate::ids::{DatasetIndex, EpisodeIndex, SampleId};
 use crate::keys;
-use crate::labels::jitter::{Stream, below, counter_hash};
+use crate::labels::jitter::{Stream, below, counter_hash, splitmix64};
 use crate::labels::{DecisionSampleRef, LabelConfig, LabelSet, Priorities};
 use crate::lerobot::{Dataset, EpisodeFrames};
 use crate::proposals::ProposalTable;
@@ -98,6 +98,20 @@ pub struct LoaderConfig {
     /// Resize camera frames to this side (bilinear) where they differ; `None` keeps them
     /// as stored. Default `None`.
     pub image_size: Option<u32>,
+    /// Training augmentation of the inputs. Default none.
+    pub augmentation: Augmentation,
+}
+
+/// Perturbations of a training sample's inputs, drawn per sample and epoch.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Augmentation {
+    /// Each camera of a sample is translated by up to this many pixels along each axis
+    /// (frame `t` and the onset alike, as one camera mounted off), edges repeated. 0 keeps
+    /// the frames as recorded.
+    pub image_shift: u32,
+    /// Std of Gaussian noise added to every normalised state value (`s_t` and the onset's
+    /// alike); 0 keeps the states as recorded. Needs normalisation.
+    pub state_noise: f32,
 }
 
 impl Default for LoaderConfig {
@@ -110,6 +124,7 @@ impl Default for LoaderConfig {
             onset_cache: 1024,
             chunk: ChunkSource::Recorded,
             image_size: None,
+            augmentation: Augmentation::default(),
         }
     }
 }
@@ -333,6 +348,14 @@ impl<'a> DecisionLoader<'a> {
             }
             norm.state.normalize(&mut state);
             norm.state.normalize(&mut onset_state);
+            let noise = self.config.augmentation.state_noise;
+            if noise > 0.0 {
+                let bits = counter_hash(config.seed, Stream::StateNoise, epoch, sample.sample_id.get());
+                let d = state.len();
+                for (i, value) in state.iter_mut().chain(onset_state.iter_mut()).enumerate() {
+                    *value += noise * standard_normal(bits, (i % d) as u64);
+                }
+            }
             norm.action.normalize(&mut chunk);
             for (n, valid) in chunk_valid.iter().enumerate() {
                 if !valid {
@@ -360,6 +383,15 @@ impl<'a> DecisionLoader<'a> {
                 Some(images) => onset = images.as_ref().clone(),
                 None => self.keep_onset(key, &onset),
             }
+            let shift = self.config.augmentation.image_shift;
+            if shift > 0 {
+                let id = sample.sample_id.get();
+                for (camera, (now, onset)) in now.iter_mut().zip(&mut onset).enumerate() {
+                    let (dx, dy) = camera_shift(config.seed, epoch, id, camera, shift);
+                    *now = now.shifted(dx, dy);
+                    *onset = onset.shifted(dx, dy);
+                }
+            }
             (now, onset)
         } else {
             (Vec::new(), Vec::new())
@@ -386,6 +418,24 @@ impl<'a> DecisionLoader<'a> {
             onset: OnsetFrame { frame: sample.onset_frame, state: onset_state, images: onset_images },
         })
     }
+}
+
+/// The translation `(dx, dy) ∈ [−max, max]²` of one camera of a sample in an epoch.
+fn camera_shift(seed: u64, epoch: u64, sample_id: u64, camera: usize, max: u32) -> (i32, i32) {
+    let bits = splitmix64(counter_hash(seed, Stream::ImageShift, epoch, sample_id) ^ camera as u64);
+    let span = 2 * u64::from(max) + 1;
+    let offset = |bits: u64| below(bits, span) as i32 - max as i32;
+    (offset(bits), offset(splitmix64(bits)))
+}
+
+/// The `index`-th standard normal draw from 64 random `bits` (Box–Muller).
+fn standard_normal(bits: u64, index: u64) -> f32 {
+    let a = splitmix64(bits ^ (2 * index + 1));
+    let b = splitmix64(a);
+    // 53-bit uniforms in (0, 1] and [0, 1).
+    let u = ((a >> 11) + 1) as f64 / (1u64 << 53) as f64;
+    let v = (b >> 11) as f64 / (1u64 << 53) as f64;
+    ((-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()) as f32
 }
 
 /// The proposals of `dataset`, checked to hold chunks of `horizon` actions.

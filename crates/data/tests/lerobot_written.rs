@@ -274,12 +274,9 @@ fn copy_dir(from: &Path, to: &Path) {
     }
 }
 
-#[test]
-fn decision_samples_of_a_video_dataset_carry_its_frames_at_the_model_size() {
-    use sparkvla_data::SampleId;
+/// The AV1 fixture with its subtask annotations, and its labels at horizon 4.
+fn annotated_av1() -> (tempfile::TempDir, Dataset, sparkvla_data::labels::LabelSet) {
     use sparkvla_data::labels::{LabelBuilder, LabelConfig, LabelSet};
-    use sparkvla_data::loader::{DecisionLoader, LoaderConfig};
-
     let dir = tempfile::tempdir().unwrap();
     copy_dir(&fixture("av1"), dir.path());
     annotate(dir.path());
@@ -287,12 +284,27 @@ fn decision_samples_of_a_video_dataset_carry_its_frames_at_the_model_size() {
     let config = LabelConfig { horizon: 4, ..LabelConfig::default() };
     let report = LabelBuilder::new(&config).build(std::slice::from_ref(&dataset)).unwrap();
     let labels = LabelSet::from_build(report, &config, std::slice::from_ref(&dataset), &["x".into()]);
-    let loader = DecisionLoader::new(
-        std::slice::from_ref(&dataset),
-        &labels,
-        LoaderConfig { image_size: Some(32), ..LoaderConfig::default() },
-    )
-    .unwrap();
+    (dir, dataset, labels)
+}
+
+/// A loader over that fixture at 32², its inputs perturbed by `augmentation`.
+fn augmented_loader<'a>(
+    dataset: &'a Dataset,
+    labels: &'a sparkvla_data::labels::LabelSet,
+    augmentation: sparkvla_data::loader::Augmentation,
+) -> sparkvla_data::loader::DecisionLoader<'a> {
+    use sparkvla_data::loader::{DecisionLoader, LoaderConfig};
+    let config = LoaderConfig { image_size: Some(32), augmentation, ..LoaderConfig::default() };
+    DecisionLoader::new(std::slice::from_ref(dataset), labels, config).unwrap()
+}
+
+#[test]
+fn decision_samples_of_a_video_dataset_carry_its_frames_at_the_model_size() {
+    use sparkvla_data::SampleId;
+    use sparkvla_data::loader::{DecisionLoader, LoaderConfig};
+
+    let (_dir, dataset, labels) = annotated_av1();
+    let loader = augmented_loader(&dataset, &labels, Default::default());
     let id = (0..labels.table.len())
         .find(|&i| {
             labels.table.episode_index[i] == 1 && labels.table.segment_index[i] == 1 && labels.table.t[i] == 9
@@ -317,6 +329,69 @@ fn decision_samples_of_a_video_dataset_carry_its_frames_at_the_model_size() {
     for (a, b) in cached.iter().zip(&fresh) {
         assert_eq!((&a.images, &a.onset.images), (&b.images, &b.onset.images), "{}", a.sample.sample_id);
     }
+}
+
+#[test]
+fn an_image_shift_moves_both_frames_of_a_sample_alike_and_differs_by_epoch() {
+    use sparkvla_data::SampleId;
+    use sparkvla_data::loader::Augmentation;
+
+    let (_dir, dataset, labels) = annotated_av1();
+    let loader =
+        |image_shift| augmented_loader(&dataset, &labels, Augmentation { image_shift, state_noise: 0.0 });
+    let (plain, shifting) = (loader(0), loader(2));
+    let draws = |epoch| -> Vec<(SampleId, u64)> {
+        labels.table.sample_id.iter().map(|&id| (SampleId(id), epoch)).collect()
+    };
+    let recorded = plain.load(&draws(0)).unwrap();
+    let epoch_zero = shifting.load(&draws(0)).unwrap();
+    assert_eq!(epoch_zero, shifting.load(&draws(0)).unwrap(), "the same draw, the same shift");
+    let offsets = (-2..=2).flat_map(|dx| (-2..=2).map(move |dy| (dx, dy)));
+    let mut moved = 0;
+    for (a, b) in recorded.iter().zip(&epoch_zero) {
+        assert_eq!((&a.state, &a.chunk, &a.command), (&b.state, &b.chunk, &b.command));
+        let (now, onset) = (&a.images[0], &a.onset.images[0]);
+        let shift = offsets.clone().find(|&(dx, dy)| {
+            now.shifted(dx, dy) == b.images[0] && onset.shifted(dx, dy) == b.onset.images[0]
+        });
+        let shift =
+            shift.unwrap_or_else(|| panic!("{}: no shift within 2 px gives both frames", a.sample.sample_id));
+        moved += usize::from(shift != (0, 0));
+    }
+    assert!(moved * 2 > recorded.len(), "{moved} of {} samples moved", recorded.len());
+    let epoch_one = shifting.load(&draws(1)).unwrap();
+    assert!(epoch_zero.iter().zip(&epoch_one).any(|(a, b)| a.images != b.images), "a new epoch, new shifts");
+}
+
+#[test]
+fn state_noise_moves_both_states_of_a_sample_alike_and_nothing_else() {
+    use sparkvla_data::SampleId;
+    use sparkvla_data::loader::Augmentation;
+
+    let (_dir, dataset, labels) = annotated_av1();
+    let loader =
+        |state_noise| augmented_loader(&dataset, &labels, Augmentation { image_shift: 0, state_noise });
+    let draws: Vec<(SampleId, u64)> = labels.table.sample_id.iter().map(|&id| (SampleId(id), 3)).collect();
+    let recorded = loader(0.0).load(&draws).unwrap();
+    let noisy = loader(0.1).load(&draws).unwrap();
+    assert_eq!(noisy, loader(0.1).load(&draws).unwrap(), "the same draw, the same noise");
+    let mut deltas = Vec::new();
+    for (a, b) in recorded.iter().zip(&noisy) {
+        assert_eq!((&a.images, &a.chunk, &a.onset.images), (&b.images, &b.chunk, &b.onset.images));
+        for d in 0..a.state.len() {
+            let delta = b.state[d] - a.state[d];
+            let onset_delta = b.onset.state[d] - a.onset.state[d];
+            assert!((delta - onset_delta).abs() < 1e-5, "{}: dimension {d}", a.sample.sample_id);
+            deltas.push(f64::from(delta));
+        }
+    }
+    let n = deltas.len() as f64;
+    let mean = deltas.iter().sum::<f64>() / n;
+    let std = (deltas.iter().map(|d| (d - mean).powi(2)).sum::<f64>() / n).sqrt();
+    assert!(
+        n >= 20.0 && mean.abs() < 0.05 && (0.07..0.13).contains(&std),
+        "{n} draws: mean {mean}, std {std}"
+    );
 }
 
 #[test]

@@ -185,6 +185,13 @@ pub struct PlannerPhase {
     pub init: String,
     /// `word-level` to build a tokenizer from the labels' texts, or a `tokenizer.json`.
     pub tokenizer: String,
+    /// Training augmentation: the onset frames the planner reads are translated by up to
+    /// this many pixels along each axis, per camera, drawn per sample and epoch; 0 turns
+    /// it off. Validation and the loop read the frames as recorded.
+    pub image_shift: u32,
+    /// Training augmentation: std of Gaussian noise on the normalised onset state the
+    /// planner reads (a state bin is 2 / `model.planner.state_bins` wide); 0 turns it off.
+    pub state_noise: f64,
 }
 
 /// `[train.selector]`.
@@ -226,12 +233,48 @@ pub struct SelectorRates {
     pub coordinates: f64,
 }
 
+/// Keys the schema gained after runs had been saved without them, each with the value
+/// (TOML) that does what the code did before the key existed.
+pub const KEYS_ADDED_LATER: &[(&str, &str)] = &[
+    ("train.pretrain.environment_weight", "0.0"),
+    ("train.selector.privileged", "false"),
+    ("train.selector.chunk", "\"recorded\""),
+    ("train.micro_batch_parts", "1"),
+    ("train.planner.image_shift", "0"),
+    ("train.planner.state_noise", "0.0"),
+];
+
 impl RunConfig {
     /// Reads `path`, applies `overrides` (`key=value`, TOML values; bare words are
     /// strings) and checks everything that can be checked without data.
     pub fn load(path: &Path, overrides: &[String]) -> Result<Self> {
         let text = std::fs::read_to_string(path).map_err(|e| TrainError::io(path, e))?;
         Self::from_toml_str(&text, path, overrides)
+    }
+
+    /// Reads a run directory's saved `config.toml` as [`RunConfig::load`] does, except that
+    /// a key added to the schema after the run was written, and so absent from it, takes
+    /// the value that keeps what that run did ([`KEYS_ADDED_LATER`]). A configuration a user
+    /// writes is still held to every key.
+    pub fn load_saved(path: &Path, overrides: &[String]) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| TrainError::io(path, e))?;
+        let mut value: toml::Value =
+            toml::from_str(&text).map_err(|e| TrainError::config(path, e.message().to_owned()))?;
+        for (key, before) in KEYS_ADDED_LATER {
+            let (tables, leaf) = key.rsplit_once('.').expect("a dotted key");
+            let mut table = value.as_table_mut();
+            for name in tables.split('.') {
+                table = table.and_then(|t| t.get_mut(name)).and_then(toml::Value::as_table_mut);
+            }
+            // A table absent altogether is left for the strict check to name.
+            if let Some(table) = table
+                && !table.contains_key(leaf)
+            {
+                let parsed: toml::Table = toml::from_str(&format!("value = {before}")).expect("a TOML value");
+                table.insert(leaf.to_owned(), parsed["value"].clone());
+            }
+        }
+        Self::from_toml_str(&toml::to_string(&value).expect("a parsed value serialises"), path, overrides)
     }
 
     /// As [`RunConfig::load`], from text; `path` names the source in errors.
@@ -345,6 +388,8 @@ impl RunConfig {
                     mode: PlannerMode::Full,
                     init: "scratch".into(),
                     tokenizer: "word-level".into(),
+                    image_shift: 0,
+                    state_noise: 0.0,
                 },
                 selector: SelectorPhase {
                     optimization,
@@ -461,6 +506,19 @@ impl RunConfig {
             positive("train.planner.lr", train.planner.lr)?;
             if train.planner.mode == PlannerMode::Lora && self.model.lora.rank == 0 {
                 return invalid("train.planner.mode", "is lora but `model.lora.rank` is 0".into());
+            }
+            let (shift, side) = (train.planner.image_shift as usize, self.model.vision.image_size);
+            if 2 * shift >= side {
+                return invalid(
+                    "train.planner.image_shift",
+                    format!(
+                        "{shift} px moves a {side}² frame (model.vision.image_size) by half its side or more"
+                    ),
+                );
+            }
+            let noise = train.planner.state_noise;
+            if !(noise >= 0.0 && noise.is_finite()) {
+                return invalid("train.planner.state_noise", format!("{noise} must be ≥ 0"));
             }
         }
         if train.phases.contains(&Phase::Selector) {
@@ -626,6 +684,31 @@ mod tests {
     }
 
     #[test]
+    fn a_saved_run_without_a_key_added_later_loads_as_it_ran_and_a_users_file_does_not() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("config.toml");
+        let mut older = mini();
+        for line in
+            ["image_shift = 0\n", "state_noise = 0.0\n", "micro_batch_parts = 0\n", "chunk = \"recorded\"\n"]
+        {
+            assert!(older.contains(line), "{line}");
+            older = older.replacen(line, "", 1);
+        }
+        std::fs::write(&path, &older).unwrap();
+        let saved = RunConfig::load_saved(&path, &[]).unwrap();
+        assert_eq!((saved.train.planner.image_shift, saved.train.planner.state_noise), (0, 0.0));
+        assert_eq!((saved.train.micro_batch_parts, saved.train.selector.chunk), (1, ChunkSource::Recorded));
+        let message = RunConfig::load(&path, &[]).unwrap_err().to_string();
+        assert!(message.contains("missing key"), "{message}");
+        // Overrides apply on top, and a key the list does not name is still required.
+        let resumed = RunConfig::load_saved(&path, &["train.planner.image_shift=2".into()]).unwrap();
+        assert_eq!(resumed.train.planner.image_shift, 2);
+        std::fs::write(&path, older.replacen("lambda_stop = ", "# lambda_stop = ", 1)).unwrap();
+        let message = RunConfig::load_saved(&path, &[]).unwrap_err().to_string();
+        assert!(message.contains("missing key `train.selector.lambda_stop`"), "{message}");
+    }
+
+    #[test]
     fn bad_values_are_caught_before_compute() {
         for (set, field) in [
             ("train.selector.batch=0", "train.selector.batch"),
@@ -638,6 +721,8 @@ mod tests {
             ("train.pretrain.actions=0", "train.pretrain.actions"),
             ("train.pretrain.actions=51", "train.pretrain.actions"),
             ("train.pretrain.environment_weight=-1", "train.pretrain.environment_weight"),
+            ("train.planner.image_shift=32", "train.planner.image_shift"),
+            ("train.planner.state_noise=-0.1", "train.planner.state_noise"),
         ] {
             let message = load(&[set]).unwrap_err().to_string();
             assert!(message.contains(field), "{set}: {message}");
@@ -649,6 +734,7 @@ mod tests {
             assert!(load(&[set]).is_ok(), "{set} with the suite's 20-wide state");
         }
         assert!(load(&["model.environment_dim=0"]).is_ok(), "the policy needs no simulator state");
+        assert!(load(&["train.planner.image_shift=31"]).is_ok(), "under half the mini preset's 64² frames");
     }
 
     #[test]

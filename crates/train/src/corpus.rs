@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use sparkvla_data::Dataset;
 use sparkvla_data::SampleId;
 use sparkvla_data::labels::{LabelSet, Priorities};
-use sparkvla_data::loader::{ChunkSource, DecisionLoader, DecisionSample, LoaderConfig};
+use sparkvla_data::loader::{Augmentation, ChunkSource, DecisionLoader, DecisionSample, LoaderConfig};
 use sparkvla_data::stats::NormStats;
 use sparkvla_model::ModelPreset;
 
@@ -93,8 +93,19 @@ impl Corpus {
         })
     }
 
-    /// A loader over the corpus, its chunks from `chunk`.
+    /// A loader over the corpus, its chunks from `chunk`, its frames as recorded.
     pub fn loader(&self, episode_cache: usize, chunk: ChunkSource) -> Result<DecisionLoader<'_>> {
+        self.training_loader(episode_cache, chunk, Augmentation::default())
+    }
+
+    /// A loader over the corpus whose samples' inputs are perturbed by `augmentation`, for
+    /// a phase's training draws.
+    pub fn training_loader(
+        &self,
+        episode_cache: usize,
+        chunk: ChunkSource,
+        augmentation: Augmentation,
+    ) -> Result<DecisionLoader<'_>> {
         Ok(DecisionLoader::new(
             &self.datasets,
             &self.labels,
@@ -103,6 +114,7 @@ impl Corpus {
                 shared_stats: self.stats.clone(),
                 chunk,
                 image_size: Some(self.image_size),
+                augmentation,
                 ..LoaderConfig::default()
             },
         )?)

@@ -153,7 +153,7 @@ impl Scored {
 
     fn from_run(dir: PathBuf, state: &TrainerState, device: &Device) -> Result<Self> {
         let run = checkpoint::run_dir_of(&dir)?;
-        let config = RunConfig::load(&run.join(CONFIG), &[])?;
+        let config = RunConfig::load_saved(&run.join(CONFIG), &[])?;
         let planner_dir = state.planner(&dir)?.ok_or_else(|| {
             TrainError::checkpoint(&dir, "names no planner (trainer.json: planner_weights)")
         })?;

@@ -141,7 +141,7 @@ pub fn export_policy(path: &Path, out: &Path, merged: bool, device: &Device) -> 
         return Ok(dir);
     }
     let run = checkpoint::run_dir_of(&dir)?;
-    let config = RunConfig::load(&run.join(CONFIG), &[])?;
+    let config = RunConfig::load_saved(&run.join(CONFIG), &[])?;
     if config.train.selector.privileged {
         return Err(TrainError::checkpoint(
             &dir,

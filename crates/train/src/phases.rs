@@ -10,7 +10,7 @@ use burn::optim::lr_scheduler::module_lr_scheduler::ModuleLearningRate;
 use burn::tensor::activation::log_softmax;
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 use sparkvla_data::SampleId;
-use sparkvla_data::loader::{ChunkSource, DecisionSample};
+use sparkvla_data::loader::{Augmentation, ChunkSource, DecisionSample};
 use sparkvla_model::context::Commands;
 use sparkvla_model::planner::{Planner, PlannerConfig};
 use sparkvla_model::tokenizer::CommandTokenizer;
@@ -181,6 +181,11 @@ impl PhaseModel for PlannerPhaseModel<'_> {
 
     fn annotate(&self, _state: &mut TrainerState) {}
 
+    fn augmentation(&self) -> Augmentation {
+        let planner = &self.config.train.planner;
+        Augmentation { image_shift: planner.image_shift, state_noise: planner.state_noise as f32 }
+    }
+
     fn describe(&self, model: &Planner) -> String {
         describe(model, self.config)
     }
@@ -284,7 +289,7 @@ impl PlannerSource {
         // Absolute, so a selector checkpoint names its planner from any directory.
         let checkpoint = std::fs::canonicalize(&checkpoint).map_err(|e| TrainError::io(&checkpoint, e))?;
         let run = checkpoint::run_dir_of(&checkpoint)?;
-        let run_config = RunConfig::load(&run.join(crate::trainer::CONFIG), &[])?;
+        let run_config = RunConfig::load_saved(&run.join(crate::trainer::CONFIG), &[])?;
         let tokenizer = CommandTokenizer::from_file(&run.join(TOKENIZER))?;
         Ok(Self { checkpoint, mode: run_config.train.planner.mode, tokenizer })
     }

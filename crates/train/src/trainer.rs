@@ -20,7 +20,7 @@ use burn::optim::{GradientsParams, ModuleOptimizer};
 use burn::tensor::distributed::{DistributedConfig, DistributedContext, ReduceOperation};
 use burn::tensor::{Device, Tensor};
 use serde::Serialize;
-use sparkvla_data::loader::{ChunkSource, DecisionLoader, DecisionSample};
+use sparkvla_data::loader::{Augmentation, ChunkSource, DecisionLoader, DecisionSample};
 use sparkvla_data::lock::OutputLock;
 use sparkvla_data::sampler::{MixedSampler, SamplerConfig};
 use sparkvla_data::stats::{NORM_STATS, NormStats};
@@ -127,7 +127,7 @@ pub fn resume(
         return Err(TrainError::config(run_dir, "holds no run to resume (no config.toml)"));
     }
     let _lock = OutputLock::beside(run_dir)?;
-    let mut config = RunConfig::load(&saved, overrides)?;
+    let mut config = RunConfig::load_saved(&saved, overrides)?;
     config.train.run_dir = run_dir.to_owned();
     run(&config, !overrides.is_empty(), monitor, stop)
 }
@@ -353,6 +353,10 @@ pub trait PhaseModel: Sync {
     fn chunk(&self) -> ChunkSource {
         ChunkSource::Recorded
     }
+    /// How the training samples' inputs are perturbed.
+    fn augmentation(&self) -> Augmentation {
+        Augmentation::default()
+    }
 }
 
 /// Shared between data-parallel workers: the decision to stop, taken by device 0
@@ -504,7 +508,11 @@ impl PhaseContext<'_> {
             step = state.step;
             samples_seen = state.samples;
         }
-        let loader = self.corpus.loader(self.config.data.episode_cache, phase.chunk())?;
+        let loader = self.corpus.training_loader(
+            self.config.data.episode_cache,
+            phase.chunk(),
+            phase.augmentation(),
+        )?;
         let mut log = if leader { Some(MetricsLog::open(&self.dir, step)?) } else { None };
         if leader {
             self.monitor.message(&format!("{} phase: {}", self.phase, phase.describe(&model)));

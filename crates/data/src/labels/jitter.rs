@@ -24,6 +24,10 @@ pub enum Stream {
     SamplerIndex = 2,
     /// A sample's chunk under `ChunkSource::Mixed`.
     ChunkSource = 3,
+    /// A sample's camera shifts (`loader::Augmentation::image_shift`).
+    ImageShift = 4,
+    /// A sample's state noise (`loader::Augmentation::state_noise`).
+    StateNoise = 5,
 }
 
 /// 64 random bits for `(seed, stream, epoch, counter)`.
