@@ -90,12 +90,16 @@ enum VisionChoice {
     Trained,
 }
 
-fn load_preset(name: &str) -> anyhow::Result<ModelPreset> {
-    let path = match name {
+/// The file a `--preset` names: a shipped preset's config, or a path.
+fn preset_path(name: &str) -> PathBuf {
+    match name {
         "mini" | "paper" => repo_file(&format!("configs/{name}.toml")),
         other => PathBuf::from(other),
-    };
-    Ok(ModelPreset::from_file(&path)?)
+    }
+}
+
+fn load_preset(name: &str) -> anyhow::Result<ModelPreset> {
+    Ok(ModelPreset::from_file(&preset_path(name))?)
 }
 
 fn uniform<const D: usize>(shape: [usize; D], seed: u64, device: &Device) -> Tensor<D> {
@@ -414,10 +418,7 @@ fn selector_vision(args: &SelectorBench) -> anyhow::Result<SelectorVision> {
             VisionChoice::Trained => SelectorVision::Trained,
         });
     }
-    let path = match args.preset.as_str() {
-        "mini" | "paper" => repo_file(&format!("configs/{}.toml", args.preset)),
-        other => PathBuf::from(other),
-    };
+    let path = preset_path(&args.preset);
     let run = RunConfig::load(&path, &[]).with_context(|| {
         format!("{} holds no run config to take `train.selector.vision` from; give --vision", path.display())
     })?;
