@@ -117,7 +117,7 @@ pub enum DataError {
         at: Origin,
         /// The cause.
         #[source]
-        source: arrow::error::ArrowError,
+        source: arrow_schema::ArrowError,
     },
     /// An image that cannot be decoded or encoded.
     #[error("{at}: image: {source}")]

@@ -2,7 +2,7 @@
 //! files lives in [`crate::lerobot::reader`].
 
 use crate::error::{DataError, Origin, Result};
-use arrow::record_batch::RecordBatch;
+use arrow_array::RecordBatch;
 use parquet::arrow::ArrowWriter;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::basic::Compression;
@@ -80,7 +80,7 @@ pub fn read_parquet(path: &Path, columns: Option<&[&str]>) -> Result<Vec<RecordB
 #[cfg(test)]
 mod tests {
     use super::*;
-    use arrow::array::{ArrayRef, Int64Array};
+    use arrow_array::{ArrayRef, Int64Array};
 
     #[test]
     fn metadata_reaches_the_embedded_arrow_schema_that_pyarrow_reads() {

@@ -17,9 +17,9 @@
 use crate::error::{DataError, Origin, Result};
 use crate::lerobot::columns::{extend_float_vectors, extend_ints};
 use crate::parquet_io::{read_parquet, write_parquet};
-use arrow::array::{ArrayRef, FixedSizeListArray, Float32Array, Int64Array};
-use arrow::datatypes::{DataType, Field, Schema};
-use arrow::record_batch::RecordBatch;
+use arrow_array::RecordBatch;
+use arrow_array::{ArrayRef, FixedSizeListArray, Float32Array, Int64Array};
+use arrow_schema::{DataType, Field, Schema};
 use std::collections::HashMap;
 use std::path::Path;
 use std::sync::Arc;

@@ -15,9 +15,11 @@ use crate::ids::{EpisodeIndex, FrameIndex, SegmentIndex};
 use crate::lerobot::columns::{extend_ints, string_values};
 use crate::parquet_io::{read_parquet, write_parquet};
 use crate::record::{RecordKind, Segment};
-use arrow::array::{Array, ArrayRef, AsArray, BooleanArray, Int64Array, StringArray};
-use arrow::datatypes::{DataType, Field, Int64Type, Schema};
-use arrow::record_batch::RecordBatch;
+use arrow_array::RecordBatch;
+use arrow_array::cast::AsArray;
+use arrow_array::types::Int64Type;
+use arrow_array::{Array, ArrayRef, BooleanArray, Int64Array, StringArray};
+use arrow_schema::{DataType, Field, Schema};
 use std::path::Path;
 use std::sync::Arc;
 

@@ -21,8 +21,10 @@ use crate::lerobot::columns::string_values;
 use crate::parquet_io::read_parquet;
 use crate::record::{RecordKind, Segment};
 use crate::segments::{read_segments, write_segments};
-use arrow::array::{Array, ArrayRef, AsArray};
-use arrow::datatypes::{DataType, Float32Type, Float64Type};
+use arrow_array::cast::AsArray;
+use arrow_array::types::{Float32Type, Float64Type};
+use arrow_array::{Array, ArrayRef};
+use arrow_schema::DataType;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -345,9 +347,9 @@ pub fn from_subtask_index(dataset: &Dataset, kind: RecordKind) -> Result<Vec<Seg
                 ));
             }
             Some(column) => match column.data_type() {
-                DataType::Int64 => column.as_primitive::<arrow::datatypes::Int64Type>().values().to_vec(),
+                DataType::Int64 => column.as_primitive::<arrow_array::types::Int64Type>().values().to_vec(),
                 DataType::Int32 => column
-                    .as_primitive::<arrow::datatypes::Int32Type>()
+                    .as_primitive::<arrow_array::types::Int32Type>()
                     .values()
                     .iter()
                     .map(|&v| i64::from(v))
@@ -379,10 +381,10 @@ pub fn from_subtask_index(dataset: &Dataset, kind: RecordKind) -> Result<Vec<Seg
             let column = batch.column(0);
             match column.data_type() {
                 DataType::Int64 => {
-                    per_frame.extend(column.as_primitive::<arrow::datatypes::Int64Type>().iter())
+                    per_frame.extend(column.as_primitive::<arrow_array::types::Int64Type>().iter())
                 }
                 DataType::Int32 => per_frame.extend(
-                    column.as_primitive::<arrow::datatypes::Int32Type>().iter().map(|v| v.map(i64::from)),
+                    column.as_primitive::<arrow_array::types::Int32Type>().iter().map(|v| v.map(i64::from)),
                 ),
                 other => return Err(DataError::invalid(at(), format!("type {other}, expected int64"))),
             }

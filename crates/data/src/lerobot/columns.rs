@@ -1,10 +1,12 @@
 //! Conversions from Arrow columns to plain vectors, accepting every physical layout LeRobot
 //! and its tools produce (`FixedSizeList` or `List` of float, scalar float, int64 or int32).
 
-use arrow::array::{
-    Array, ArrayRef, AsArray, BinaryArray, FixedSizeListArray, LargeBinaryArray, ListArray, StructArray,
+use arrow_array::cast::AsArray;
+use arrow_array::types::{Float32Type, Float64Type, Int32Type, Int64Type};
+use arrow_array::{
+    Array, ArrayRef, BinaryArray, FixedSizeListArray, LargeBinaryArray, ListArray, StructArray,
 };
-use arrow::datatypes::{DataType, Float32Type, Float64Type, Int32Type, Int64Type};
+use arrow_schema::DataType;
 
 /// Why a column could not be converted; the caller adds file, episode and field.
 pub(crate) type ColumnResult<T> = Result<T, String>;

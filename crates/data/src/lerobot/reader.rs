@@ -31,8 +31,9 @@ use crate::record::{RecordMeta, Segment};
 use crate::segments::read_segments;
 use crate::stats::{FeatureStats, Stats};
 use crate::video::{self, VideoPool};
-use arrow::array::{Array, AsArray};
-use arrow::datatypes::DataType;
+use arrow_array::Array;
+use arrow_array::cast::AsArray;
+use arrow_schema::DataType;
 use parquet::arrow::ProjectionMask;
 use parquet::arrow::arrow_reader::{
     ArrowReaderMetadata, ArrowReaderOptions, ParquetRecordBatchReaderBuilder, RowSelection, RowSelector,
@@ -450,7 +451,7 @@ impl Dataset {
         &self,
         episode: EpisodeIndex,
         columns: &[&str],
-    ) -> Result<Vec<arrow::record_batch::RecordBatch>> {
+    ) -> Result<Vec<arrow_array::RecordBatch>> {
         self.read_rows(episode, None, columns)
     }
 
@@ -461,7 +462,7 @@ impl Dataset {
         episode: EpisodeIndex,
         rows: Option<&[usize]>,
         columns: &[&str],
-    ) -> Result<Vec<arrow::record_batch::RecordBatch>> {
+    ) -> Result<Vec<arrow_array::RecordBatch>> {
         let entry = self.episode(episode)?;
         let path = &self.files[entry.file].path;
         let metadata = self.file_metadata(entry.file, episode)?.clone();
@@ -987,7 +988,7 @@ fn video_keys(info: &Info) -> Vec<String> {
     info.features.iter().filter(|(_, f)| f.dtype == Dtype::Video).map(|(k, _)| k.clone()).collect()
 }
 
-fn string_lists(column: &arrow::array::ArrayRef) -> std::result::Result<Vec<Vec<String>>, String> {
+fn string_lists(column: &arrow_array::ArrayRef) -> std::result::Result<Vec<Vec<String>>, String> {
     let (values, offsets): (_, Vec<usize>) = if let Some(list) = column.as_list_opt::<i32>() {
         (list.values().clone(), list.value_offsets().iter().map(|&o| o as usize).collect())
     } else if let Some(list) = column.as_list_opt::<i64>() {

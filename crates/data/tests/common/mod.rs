@@ -3,12 +3,12 @@
 //! `huggingface` footer key, pandas-style `tasks.parquet`), and can break any rule on purpose.
 #![allow(dead_code)]
 
-use arrow::array::{
+use arrow_array::RecordBatch;
+use arrow_array::{
     ArrayRef, BinaryArray, BooleanArray, Float32Array, Int64Array, ListArray, StringArray, StructArray,
 };
-use arrow::buffer::OffsetBuffer;
-use arrow::datatypes::{DataType, Field, Fields};
-use arrow::record_batch::RecordBatch;
+use arrow_buffer::OffsetBuffer;
+use arrow_schema::{DataType, Field, Fields};
 use parquet::arrow::ArrowWriter;
 use parquet::file::metadata::KeyValue;
 use parquet::file::properties::WriterProperties;
@@ -142,7 +142,7 @@ fn data_batch(episodes: &[ForeignEpisode], first_episode: usize, first_index: i6
         image_columns.push(images(ep, e.length));
     }
     let n = frame_index.len();
-    let image_refs: Vec<&dyn arrow::array::Array> = image_columns.iter().map(|a| a.as_ref()).collect();
+    let image_refs: Vec<&dyn arrow_array::Array> = image_columns.iter().map(|a| a.as_ref()).collect();
     let mut extra: Vec<(&str, ArrayRef)> = Vec::new();
     if episodes.iter().any(|e| e.language.is_some()) {
         extra.push(("language_persistent", language_column(episodes)));
@@ -157,7 +157,7 @@ fn data_batch(episodes: &[ForeignEpisode], first_episode: usize, first_index: i6
     let batch = RecordBatch::try_from_iter(vec![
         ("observation.state", list(state, STATE_DIM)),
         ("action", list(action, ACTION_DIM)),
-        (CAMERA, arrow::compute::concat(&image_refs).unwrap()),
+        (CAMERA, arrow_select::concat::concat(&image_refs).unwrap()),
         (
             "timestamp",
             Arc::new(Float32Array::from_iter_values(frame_index.iter().map(|&f| f as f32 / 20.0)))
@@ -212,7 +212,7 @@ fn language_column(episodes: &[ForeignEpisode]) -> ArrayRef {
             Arc::new(StringArray::from(content)),
             Arc::new(StringArray::from(style)),
             Arc::new(Float32Array::from(stamp)),
-            Arc::new(arrow::array::NullArray::new(n)),
+            Arc::new(arrow_array::NullArray::new(n)),
         ],
         None,
     );
