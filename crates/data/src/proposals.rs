@@ -17,8 +17,7 @@
 use crate::error::{DataError, Origin, Result};
 use crate::lerobot::columns::{extend_float_vectors, extend_ints};
 use crate::parquet_io::{read_parquet, write_parquet};
-use arrow_array::RecordBatch;
-use arrow_array::{ArrayRef, FixedSizeListArray, Float32Array, Int64Array};
+use arrow_array::{ArrayRef, FixedSizeListArray, Float32Array, Int64Array, RecordBatch};
 use arrow_schema::{DataType, Field, Schema};
 use std::collections::HashMap;
 use std::path::Path;

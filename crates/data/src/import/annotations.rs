@@ -22,7 +22,7 @@ use crate::parquet_io::read_parquet;
 use crate::record::{RecordKind, Segment};
 use crate::segments::{read_segments, write_segments};
 use arrow_array::cast::AsArray;
-use arrow_array::types::{Float32Type, Float64Type};
+use arrow_array::types::{Float32Type, Float64Type, Int32Type, Int64Type};
 use arrow_array::{Array, ArrayRef};
 use arrow_schema::DataType;
 use std::collections::BTreeMap;
@@ -347,13 +347,10 @@ pub fn from_subtask_index(dataset: &Dataset, kind: RecordKind) -> Result<Vec<Seg
                 ));
             }
             Some(column) => match column.data_type() {
-                DataType::Int64 => column.as_primitive::<arrow_array::types::Int64Type>().values().to_vec(),
-                DataType::Int32 => column
-                    .as_primitive::<arrow_array::types::Int32Type>()
-                    .values()
-                    .iter()
-                    .map(|&v| i64::from(v))
-                    .collect(),
+                DataType::Int64 => column.as_primitive::<Int64Type>().values().to_vec(),
+                DataType::Int32 => {
+                    column.as_primitive::<Int32Type>().values().iter().map(|&v| i64::from(v)).collect()
+                }
                 other => {
                     return Err(DataError::invalid(
                         Origin::file(&table_path).field(SUBTASK_INDEX),
@@ -380,12 +377,10 @@ pub fn from_subtask_index(dataset: &Dataset, kind: RecordKind) -> Result<Vec<Seg
         for batch in dataset.read_columns(entry.index, &[SUBTASK_INDEX])? {
             let column = batch.column(0);
             match column.data_type() {
-                DataType::Int64 => {
-                    per_frame.extend(column.as_primitive::<arrow_array::types::Int64Type>().iter())
+                DataType::Int64 => per_frame.extend(column.as_primitive::<Int64Type>().iter()),
+                DataType::Int32 => {
+                    per_frame.extend(column.as_primitive::<Int32Type>().iter().map(|v| v.map(i64::from)))
                 }
-                DataType::Int32 => per_frame.extend(
-                    column.as_primitive::<arrow_array::types::Int32Type>().iter().map(|v| v.map(i64::from)),
-                ),
                 other => return Err(DataError::invalid(at(), format!("type {other}, expected int64"))),
             }
         }

@@ -10,10 +10,11 @@ use crate::files::{Siblings, publish, write_json};
 use crate::lerobot::{CodebaseVersion, Dataset};
 use crate::parquet_io::{WriteOptions, read_parquet, write_parquet};
 use crate::record::RecordKind;
-use arrow_array::RecordBatch;
 use arrow_array::cast::AsArray;
 use arrow_array::types::{Int64Type, UInt32Type, UInt64Type};
-use arrow_array::{Array, ArrayRef, BooleanArray, Int64Array, StringArray, UInt32Array, UInt64Array};
+use arrow_array::{
+    Array, ArrayRef, BooleanArray, Int64Array, RecordBatch, StringArray, UInt32Array, UInt64Array,
+};
 use arrow_schema::{DataType, Field, Schema};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;

@@ -20,10 +20,9 @@ use crate::record::{RecordKind, Segment};
 use crate::segments::write_segments;
 use crate::stats::{FeatureStats, Stats};
 use crate::video::{VideoCodec, VideoEncoder};
-use arrow_array::RecordBatch;
 use arrow_array::{
     ArrayRef, BinaryArray, FixedSizeListArray, Float32Array, Float64Array, Int64Array, ListArray,
-    StringArray, StructArray,
+    RecordBatch, StringArray, StructArray,
 };
 use arrow_buffer::OffsetBuffer;
 use arrow_schema::{DataType, Field, Fields, Schema};

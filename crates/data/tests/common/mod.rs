@@ -3,9 +3,9 @@
 //! `huggingface` footer key, pandas-style `tasks.parquet`), and can break any rule on purpose.
 #![allow(dead_code)]
 
-use arrow_array::RecordBatch;
 use arrow_array::{
-    ArrayRef, BinaryArray, BooleanArray, Float32Array, Int64Array, ListArray, StringArray, StructArray,
+    ArrayRef, BinaryArray, BooleanArray, Float32Array, Int64Array, ListArray, RecordBatch, StringArray,
+    StructArray,
 };
 use arrow_buffer::OffsetBuffer;
 use arrow_schema::{DataType, Field, Fields};
