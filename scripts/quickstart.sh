@@ -48,11 +48,14 @@ elapsed "pretraining, then training the planner and the selector"
 # next subtask's motion means STOP, never shown in the loop, and keeps going after goals
 # (closed-loop stop accuracy 55 → 93 % on val). README: "Pretraining longer, mixed chunks".
 # The selector (and the stop head) train their copy of the vision tower: configs/mini.toml
-# says why.
+# says why. The planner phase regresses the simulator state at each segment's onset from
+# the state that decides the command's first word: its greedy commands on the onsets of 80
+# val demonstrations, 89.2 / 91.0 % exact without and 97.0 / 94.0 % with it (train.seed 7 / 8;
+# README: "Reading the scene where the command is decided").
 "$bin" train --config configs/mini.toml --set data.labels="$run/labels" --set data.validation="$run/labels-val" \
     --set train.run_dir="$run/train" --set train.pretrain.environment_weight=1 \
     --set train.pretrain.steps=900 --set train.pretrain.warmup=90 \
-    --set train.planner.steps=800 --set train.planner.warmup=80 \
+    --set train.planner.steps=800 --set train.planner.warmup=80 --set train.planner.environment_weight=1 \
     --set train.selector.steps=3000 --set train.selector.warmup=300 --set train.selector.chunk=mixed
 # The trained selector as a portable policy bundle: the evaluations below run from it.
 "$bin" export --checkpoint "$run/train" --out "$run/policy"

@@ -66,9 +66,17 @@ fn collect_train_and_evaluate_in_the_simulator_with_resume_and_merge() {
         "train.selector.steps=2".into(),
         "train.selector.batch=4".into(),
         "train.selector.warmup=1".into(),
+        // The simulator state `collect` records, as an auxiliary target of both phases
+        // before the selector.
+        "train.pretrain.environment_weight=1".into(),
+        "train.planner.environment_weight=1".into(),
     ];
     let args = train_mini_args(&sets);
     ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    // The planner's head sits beside its weights, which stay the planner alone: the
+    // selector phase above loaded them as a plain planner.
+    let planner_checkpoint = run.join("planner/checkpoints/step-0000002");
+    assert!(planner_checkpoint.join("environment_head.safetensors").is_file());
 
     // The selector with its trained planner on two conditions, one case each.
     let eval = dir.path().join("eval");

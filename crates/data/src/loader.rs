@@ -29,6 +29,9 @@ pub struct OnsetFrame {
     pub state: Vec<f32>,
     /// Camera images at the onset.
     pub images: Vec<CameraImage>,
+    /// Simulator state at the onset, normalised like [`DecisionSample::environment`] and
+    /// empty when it is; an auxiliary target of the planner phase, never an input.
+    pub environment: Vec<f32>,
 }
 
 /// Everything the selector needs at one decision point.
@@ -337,14 +340,19 @@ impl<'a> DecisionLoader<'a> {
         let mut state = frames.state_at(t).to_vec();
         let mut onset_state = frames.state_at(onset_frame).to_vec();
         let mut environment = frames.environment_at(t).to_vec();
+        let mut onset_environment = frames.environment_at(onset_frame).to_vec();
         if let Some(norm) = &self.normalizers[sample.dataset_index.get() as usize] {
             match &norm.environment {
                 Some(environment_norm) if environment_norm.dim() == environment.len() => {
-                    environment_norm.normalize(&mut environment)
+                    environment_norm.normalize(&mut environment);
+                    environment_norm.normalize(&mut onset_environment);
                 }
                 // Without a normaliser of its width the simulator state is dropped: raw, it
                 // would be a different input scale in every run.
-                _ => environment.clear(),
+                _ => {
+                    environment.clear();
+                    onset_environment.clear();
+                }
             }
             norm.state.normalize(&mut state);
             norm.state.normalize(&mut onset_state);
@@ -415,7 +423,12 @@ impl<'a> DecisionLoader<'a> {
             instruction: entry.tasks.first().cloned().unwrap_or_default(),
             command: segments[k].command.clone(),
             history: segments[..k].iter().map(|s| s.command.clone()).collect(),
-            onset: OnsetFrame { frame: sample.onset_frame, state: onset_state, images: onset_images },
+            onset: OnsetFrame {
+                frame: sample.onset_frame,
+                state: onset_state,
+                images: onset_images,
+                environment: onset_environment,
+            },
         })
     }
 }

@@ -18,7 +18,7 @@ use burn::tensor::{Device, Int, Tensor, TensorData};
 use crate::backbone::{
     Backbone, BackboneConfig, BackboneInput, BackboneOutput, Generation, GenerationOptions,
 };
-use crate::layers::prefix_lm_mask;
+use crate::layers::{GeluMlp, GeluMlpConfig, prefix_lm_mask};
 use crate::selector::LoraConfig;
 use crate::vision::{Vision, VisionConfig};
 
@@ -109,6 +109,24 @@ impl Planner {
         commands: &[Vec<u32>],
         pad: u32,
     ) -> Tensor<3> {
+        self.command_logits_and_readout(pixels, prompts, commands, pad).0
+    }
+
+    /// [`Planner::command_logits`], and the last layer's state at each prompt's last
+    /// token: the state that predicts the command's first word, with the images and the
+    /// prompt in view and no command token yet. An auxiliary head on it asks the scene
+    /// the command depends on to be read where the command is decided.
+    ///
+    /// # Shapes
+    /// - `pixels`: `[b, c, 3, image, image]`; `prompts`, `commands`: `b` id lists
+    /// - output: logits `[b, L, vocab]` as [`Planner::command_logits`], readout `[b, d]`
+    pub fn command_logits_and_readout(
+        &self,
+        pixels: Tensor<5>,
+        prompts: &[Vec<u32>],
+        commands: &[Vec<u32>],
+        pad: u32,
+    ) -> (Tensor<3>, Tensor<2>) {
         let (out, layout) = self.teacher_forced(pixels, prompts, commands, pad, false);
         let b = prompts.len();
         let longest_command = commands.iter().map(Vec::len).max().unwrap_or(1);
@@ -122,7 +140,8 @@ impl Planner {
         let targets =
             Tensor::<2, Int>::from_data(TensorData::new(targets, [b, longest_command]), &layout.device);
         let predicting = out.last.gather(1, targets.unsqueeze_dim::<3>(2).expand([b, longest_command, d])); // [b, L, d]
-        self.language_model.logits(predicting)
+        let readout = predicting.clone().narrow(1, 0, 1).reshape([b, d]);
+        (self.language_model.logits(predicting), readout)
     }
 
     /// Teacher-forced raw anchor sources: the penultimate-layer state at each command's
@@ -237,4 +256,112 @@ impl Planner {
 struct Layout {
     image_tokens: usize,
     device: Device,
+}
+
+/// Configuration of [`PlannerWithEnvironmentHead`].
+#[derive(Config, Debug, PartialEq)]
+pub struct PlannerWithEnvironmentHeadConfig {
+    /// The planner.
+    pub planner: PlannerConfig,
+    /// Width `d_e` of the simulator state the head regresses. Default: 0 (no head; the
+    /// planner alone).
+    #[config(default = 0)]
+    pub environment_dim: usize,
+}
+
+/// The planner as its training phase holds it: with an optional head that regresses the
+/// simulator state at the segment's onset from [`Planner::command_logits_and_readout`]'s
+/// readout. The head is a training target's reader; the loop and the selector use the
+/// planner alone.
+#[derive(Module, Debug)]
+pub struct PlannerWithEnvironmentHead {
+    /// The planner being trained.
+    pub planner: Planner,
+    /// `[d → d → d_e]`, when the auxiliary target is on.
+    pub environment_head: Option<GeluMlp>,
+}
+
+impl PlannerWithEnvironmentHeadConfig {
+    /// Wraps `planner` (fresh or loaded) with a fresh head.
+    pub fn init_with(&self, planner: Planner, device: &Device) -> PlannerWithEnvironmentHead {
+        let d = self.planner.backbone.hidden_size;
+        PlannerWithEnvironmentHead {
+            planner,
+            environment_head: (self.environment_dim > 0)
+                .then(|| GeluMlpConfig::new(d, d, self.environment_dim).init(device)),
+        }
+    }
+}
+
+impl PlannerWithEnvironmentHead {
+    /// Teacher-forced command logits and, with the head, the predicted onset state.
+    ///
+    /// # Shapes
+    /// - `pixels`: `[b, c, 3, image, image]`; `prompts`, `commands`: `b` id lists
+    /// - output: logits `[b, L, vocab]`, environment `[b, d_e]` normalised
+    pub fn forward(
+        &self,
+        pixels: Tensor<5>,
+        prompts: &[Vec<u32>],
+        commands: &[Vec<u32>],
+        pad: u32,
+    ) -> (Tensor<3>, Option<Tensor<2>>) {
+        match &self.environment_head {
+            Some(head) => {
+                let (logits, readout) =
+                    self.planner.command_logits_and_readout(pixels, prompts, commands, pad);
+                (logits, Some(head.forward(readout)))
+            }
+            None => (self.planner.command_logits(pixels, prompts, commands, pad), None),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::testing::{assert_close, device, random};
+
+    fn config() -> PlannerConfig {
+        crate::ModelPreset::from_file(
+            &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/mini.toml"),
+        )
+        .unwrap()
+        .planner_config()
+    }
+
+    #[test]
+    fn the_readout_is_the_state_that_predicts_the_first_command_token() {
+        let device = device();
+        let config = config();
+        let planner = config.init(&device);
+        let side = config.vision.image_size;
+        let pixels = random([2, 2, 3, side, side], 3, &device);
+        let prompts = vec![vec![3, 4, 5], vec![6, 7]];
+        let commands = vec![vec![8, 9], vec![10, 11, 12]];
+        let (logits, readout) = planner.command_logits_and_readout(pixels.clone(), &prompts, &commands, 0);
+        assert_eq!(readout.dims(), [2, config.backbone.hidden_size]);
+        let first = planner.language_model.logits(readout.unsqueeze_dim::<3>(1)); // [2, 1, vocab]
+        let expected = logits.clone().narrow(1, 0, 1);
+        assert_close(&first, &expected, 1e-5);
+        let alone = planner.command_logits(pixels, &prompts, &commands, 0);
+        assert_close(&alone, &logits, 1e-5);
+    }
+
+    #[test]
+    fn the_environment_head_trains_the_vision_tower() {
+        let device = device();
+        let config = config();
+        let side = config.vision.image_size;
+        let model = PlannerWithEnvironmentHeadConfig::new(config.clone())
+            .with_environment_dim(5)
+            .init_with(config.init(&device), &device);
+        let pixels = random([2, 2, 3, side, side], 4, &device);
+        let (_, environment) = model.forward(pixels, &[vec![3, 4], vec![5]], &[vec![6], vec![7, 8]], 0);
+        let environment = environment.expect("the head is configured");
+        assert_eq!(environment.dims(), [2, 5]);
+        let grads = environment.powi_scalar(2).sum().backward();
+        let patch = model.planner.vision_tower.embeddings.patch_embedding.weight.grad(&grads);
+        assert!(patch.is_some_and(|g| g.abs().sum().into_scalar::<f32>() > 0.0));
+    }
 }

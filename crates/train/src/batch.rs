@@ -64,21 +64,40 @@ pub fn decision_tensors(
     })
 }
 
-/// The normalised simulator state of every sample, `[b, d_e]`, for the auxiliary
+/// The normalised simulator state of every sample at `t`, `[b, d_e]`, for the auxiliary
 /// pretraining target and the privileged probe.
 pub fn environment(samples: &[DecisionSample], environment_dim: usize, device: &Device) -> Result<Tensor<2>> {
-    if let Some(sample) = samples.iter().find(|s| s.environment.len() != environment_dim) {
+    environment_rows(samples, |s| s.environment.as_slice(), environment_dim, device)
+}
+
+/// The normalised simulator state at every sample's segment onset, `[b, d_e]`, for the
+/// planner phase's auxiliary target.
+pub fn onset_environment(
+    samples: &[DecisionSample],
+    environment_dim: usize,
+    device: &Device,
+) -> Result<Tensor<2>> {
+    environment_rows(samples, |s| s.onset.environment.as_slice(), environment_dim, device)
+}
+
+fn environment_rows(
+    samples: &[DecisionSample],
+    row: impl Fn(&DecisionSample) -> &[f32],
+    environment_dim: usize,
+    device: &Device,
+) -> Result<Tensor<2>> {
+    if let Some(sample) = samples.iter().find(|&s| row(s).len() != environment_dim) {
         return Err(TrainError::config(
             "model.environment_dim",
             format!(
                 "is {environment_dim}, {} has {} values of `observation.environment_state` \
                  (its dataset records none, or the run's norm_stats.json has no entry for it)",
                 sample.sample.sample_id,
-                sample.environment.len()
+                row(sample).len()
             ),
         ));
     }
-    let rows: Vec<&[f32]> = samples.iter().map(|s| s.environment.as_slice()).collect();
+    let rows: Vec<&[f32]> = samples.iter().map(&row).collect();
     Ok(matrix(&rows, environment_dim, device))
 }
 

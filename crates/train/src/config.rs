@@ -192,6 +192,10 @@ pub struct PlannerPhase {
     /// Training augmentation: std of Gaussian noise on the normalised onset state the
     /// planner reads (a state bin is 2 / `model.planner.state_bins` wide); 0 turns it off.
     pub state_noise: f64,
+    /// Weight of the auxiliary regression of the simulator state at the segment's onset
+    /// from the state that predicts the command's first word, beside the cross-entropy;
+    /// 0 turns it off.
+    pub environment_weight: f64,
 }
 
 /// `[train.selector]`.
@@ -242,6 +246,7 @@ pub const KEYS_ADDED_LATER: &[(&str, &str)] = &[
     ("train.micro_batch_parts", "1"),
     ("train.planner.image_shift", "0"),
     ("train.planner.state_noise", "0.0"),
+    ("train.planner.environment_weight", "0.0"),
 ];
 
 impl RunConfig {
@@ -390,6 +395,7 @@ impl RunConfig {
                     tokenizer: "word-level".into(),
                     image_shift: 0,
                     state_noise: 0.0,
+                    environment_weight: 0.0,
                 },
                 selector: SelectorPhase {
                     optimization,
@@ -408,6 +414,19 @@ impl RunConfig {
     fn validate(&self, path: &Path) -> Result<()> {
         let invalid =
             |field: &str, message: String| Err(TrainError::config(path, format!("`{field}` {message}")));
+        let environment_weight = |field: &str, weight: f64| {
+            if !(weight >= 0.0 && weight.is_finite()) {
+                return invalid(field, format!("{weight} must be ≥ 0"));
+            }
+            if weight > 0.0 && self.model.environment_dim == 0 {
+                return invalid(
+                    field,
+                    "is positive but `model.environment_dim` is 0: there is no simulator state to regress"
+                        .into(),
+                );
+            }
+            Ok(())
+        };
         let train = &self.train;
         if train.phases.is_empty() {
             return invalid(
@@ -490,17 +509,7 @@ impl RunConfig {
                     format!("{actions} is outside 1..={} (model.horizon)", self.model.horizon),
                 );
             }
-            let weight = train.pretrain.environment_weight;
-            if !(weight >= 0.0 && weight.is_finite()) {
-                return invalid("train.pretrain.environment_weight", format!("{weight} must be ≥ 0"));
-            }
-            if weight > 0.0 && self.model.environment_dim == 0 {
-                return invalid(
-                    "train.pretrain.environment_weight",
-                    "is positive but `model.environment_dim` is 0: there is no simulator state to regress"
-                        .into(),
-                );
-            }
+            environment_weight("train.pretrain.environment_weight", train.pretrain.environment_weight)?;
         }
         if train.phases.contains(&Phase::Planner) {
             positive("train.planner.lr", train.planner.lr)?;
@@ -520,6 +529,7 @@ impl RunConfig {
             if !(noise >= 0.0 && noise.is_finite()) {
                 return invalid("train.planner.state_noise", format!("{noise} must be ≥ 0"));
             }
+            environment_weight("train.planner.environment_weight", train.planner.environment_weight)?;
         }
         if train.phases.contains(&Phase::Selector) {
             let s = &train.selector;
@@ -723,12 +733,17 @@ mod tests {
             ("train.pretrain.environment_weight=-1", "train.pretrain.environment_weight"),
             ("train.planner.image_shift=32", "train.planner.image_shift"),
             ("train.planner.state_noise=-0.1", "train.planner.state_noise"),
+            ("train.planner.environment_weight=-1", "train.planner.environment_weight"),
         ] {
             let message = load(&[set]).unwrap_err().to_string();
             assert!(message.contains(field), "{set}: {message}");
         }
         // Simulator state is needed only where something reads it.
-        for set in ["train.pretrain.environment_weight=1", "train.selector.privileged=true"] {
+        for set in [
+            "train.pretrain.environment_weight=1",
+            "train.planner.environment_weight=1",
+            "train.selector.privileged=true",
+        ] {
             let message = load(&[set, "model.environment_dim=0"]).unwrap_err().to_string();
             assert!(message.contains(set.split('=').next().unwrap()), "{set}: {message}");
             assert!(load(&[set]).is_ok(), "{set} with the suite's 20-wide state");

@@ -12,14 +12,16 @@ use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 use sparkvla_data::SampleId;
 use sparkvla_data::loader::{Augmentation, ChunkSource, DecisionSample};
 use sparkvla_model::context::Commands;
-use sparkvla_model::planner::{Planner, PlannerConfig};
+use sparkvla_model::planner::{
+    Planner, PlannerConfig, PlannerWithEnvironmentHead, PlannerWithEnvironmentHeadConfig,
+};
 use sparkvla_model::tokenizer::CommandTokenizer;
 use sparkvla_model::weights::{
     load_module, load_planner, load_selector_weights, save_module, save_selector_weights,
 };
 use sparkvla_model::{ModelPreset, Selector, SelectorInput};
 
-use crate::batch::{decision_tensors, onset_prompt, pixels};
+use crate::batch::{decision_tensors, onset_environment, onset_prompt, pixels};
 use crate::checkpoint::{self, TrainerState};
 use crate::config::{Phase, PlannerMode, RunConfig, SelectorObjective, SelectorVision};
 use crate::corpus::{Corpus, unjittered};
@@ -30,15 +32,22 @@ use crate::generation::{generate_commands, segment_onsets};
 use crate::loss::{SelectorTargets, selector_loss, stop_head_loss};
 use crate::offline::{OfflineAccumulator, OfflineMetrics};
 use crate::optim::{selector_rates, stable_param_ids};
+use crate::pretrain::ExplainedVariance;
 use crate::trainer::{PhaseContext, PhaseModel, StepLoss, TOKENIZER, for_each_batch};
 
 type Metrics = serde_json::Map<String, serde_json::Value>;
+
+/// The file beside a planner checkpoint's weights that holds the planner phase's
+/// simulator-state head, when `train.planner.environment_weight` is on. The weights file
+/// itself stays the planner alone, as every reader of a planner checkpoint expects.
+pub const PLANNER_ENVIRONMENT_HEAD: &str = "environment_head.safetensors";
 
 /// The planner phase.
 #[derive(Debug)]
 pub struct PlannerPhaseModel<'a> {
     config: &'a RunConfig,
     planner: PlannerConfig,
+    module: PlannerWithEnvironmentHeadConfig,
     tokenizer: &'a CommandTokenizer,
     validation: Option<(&'a Corpus, Vec<SampleId>)>,
     batch: usize,
@@ -51,6 +60,7 @@ impl<'a> PlannerPhaseModel<'a> {
         Ok(Self {
             config,
             planner: config.model.planner_config(),
+            module: planner_module_config(config),
             tokenizer: context.tokenizer,
             validation: context.validation.map(|v| (v, v.spread(config.train.validation_samples))),
             batch: context.optimization().batch / context.optimization().accumulation,
@@ -65,13 +75,15 @@ impl<'a> PlannerPhaseModel<'a> {
         }
     }
 
-    /// Teacher-forced cross-entropy, token accuracy and per-row exact match.
+    /// Teacher-forced cross-entropy, token accuracy and per-row exact match, and the
+    /// simulator-state head's prediction and target at the onsets (`[b, d_e]` each) when
+    /// the model has the head.
     fn forward(
         &self,
-        model: &Planner,
+        model: &PlannerWithEnvironmentHead,
         samples: &[DecisionSample],
         device: &Device,
-    ) -> Result<(Tensor<1>, Tensor<1>, Vec<bool>)> {
+    ) -> Result<PlannerForward> {
         let onsets: Vec<_> = samples.iter().map(|s| s.onset.images.as_slice()).collect();
         let pixels = pixels(&onsets, self.config.model.cameras, self.config.model.vision.image_size, device)?;
         let bins = self.config.model.planner.state_bins;
@@ -79,7 +91,13 @@ impl<'a> PlannerPhaseModel<'a> {
             samples.iter().map(|s| onset_prompt(s, self.tokenizer, bins)).collect::<Result<Vec<_>>>()?;
         let commands =
             samples.iter().map(|s| self.tokenizer.command(&s.command)).collect::<Result<Vec<_>, _>>()?;
-        let logits = model.command_logits(pixels, &prompts, &commands, self.tokenizer.pad); // [b, L, V]
+        let (logits, environment) = model.forward(pixels, &prompts, &commands, self.tokenizer.pad); // [b, L, V]
+        let environment = match environment {
+            Some(predicted) => {
+                Some((predicted, onset_environment(samples, self.config.model.environment_dim, device)?))
+            }
+            None => None,
+        };
         let [b, l, _] = logits.dims();
         let mut targets = Vec::with_capacity(b * l);
         let mut mask = Vec::with_capacity(b * l);
@@ -99,14 +117,38 @@ impl<'a> PlannerPhaseModel<'a> {
         let accuracy = hits.clone().sum() / count;
         let per_row: Vec<f32> =
             (hits - mask).sum_dim(1).into_data().convert::<f32>().try_to_vec::<f32>().expect("f32");
-        Ok((loss, accuracy, per_row.iter().map(|&missed| missed == 0.0).collect()))
+        Ok(PlannerForward {
+            cross_entropy: loss,
+            token_accuracy: accuracy,
+            exact: per_row.iter().map(|&missed| missed == 0.0).collect(),
+            environment,
+        })
     }
 }
 
-impl PhaseModel for PlannerPhaseModel<'_> {
-    type Model = Planner;
+/// What the planner phase computes on one batch.
+struct PlannerForward {
+    /// Mean next-token cross-entropy over command tokens: `[1]`.
+    cross_entropy: Tensor<1>,
+    /// Share of command tokens predicted right: `[1]`.
+    token_accuracy: Tensor<1>,
+    /// Whether each row's command was predicted right throughout.
+    exact: Vec<bool>,
+    /// The onset-state head's prediction and target, `[b, d_e]` each, when it is on.
+    environment: Option<(Tensor<2>, Tensor<2>)>,
+}
 
-    fn initial(&self, device: &Device) -> Result<Planner> {
+/// The module the planner phase trains, from the run's preset.
+pub fn planner_module_config(config: &RunConfig) -> PlannerWithEnvironmentHeadConfig {
+    let environment_dim =
+        if config.train.planner.environment_weight > 0.0 { config.model.environment_dim } else { 0 };
+    PlannerWithEnvironmentHeadConfig::new(config.model.planner_config()).with_environment_dim(environment_dim)
+}
+
+impl PhaseModel for PlannerPhaseModel<'_> {
+    type Model = PlannerWithEnvironmentHead;
+
+    fn initial(&self, device: &Device) -> Result<PlannerWithEnvironmentHead> {
         let init = &self.config.train.planner.init;
         let planner = if self.config.train.phases.contains(&Phase::Pretrain) {
             // `init` already started the pretraining phase.
@@ -122,17 +164,24 @@ impl PhaseModel for PlannerPhaseModel<'_> {
             PlannerMode::Full => planner,
             PlannerMode::Lora => planner.with_lora(&self.config.model.lora),
         };
-        Ok(stable_param_ids(planner))
+        Ok(stable_param_ids(self.module.init_with(planner, device)))
     }
 
-    fn load(&self, device: &Device, weights: &Path) -> Result<Planner> {
-        let mut planner = self.structure(device);
-        load_module(&mut planner, weights)?;
-        Ok(stable_param_ids(planner))
+    fn load(&self, device: &Device, weights: &Path) -> Result<PlannerWithEnvironmentHead> {
+        let mut model = self.module.init_with(self.structure(device), device);
+        load_module(&mut model.planner, weights)?;
+        if let Some(head) = &mut model.environment_head {
+            load_module(head, &weights.with_file_name(PLANNER_ENVIRONMENT_HEAD))?;
+        }
+        Ok(stable_param_ids(model))
     }
 
-    fn save(&self, model: &Planner, weights: &Path) -> Result<()> {
-        Ok(save_module(model, weights)?)
+    fn save(&self, model: &PlannerWithEnvironmentHead, weights: &Path) -> Result<()> {
+        save_module(&model.planner, weights)?;
+        if let Some(head) = &model.environment_head {
+            save_module(head, &weights.with_file_name(PLANNER_ENVIRONMENT_HEAD))?;
+        }
+        Ok(())
     }
 
     fn rates(&self, factor: f64) -> (ModuleLearningRate, f64) {
@@ -140,23 +189,43 @@ impl PhaseModel for PlannerPhaseModel<'_> {
         (lr.into(), lr)
     }
 
-    fn loss(&self, model: &Planner, samples: &[DecisionSample], device: &Device) -> Result<StepLoss> {
-        let (loss, accuracy, _) = self.forward(model, samples, device)?;
-        Ok(StepLoss { total: loss, parts: vec![("token_accuracy", accuracy)] })
+    fn loss(
+        &self,
+        model: &PlannerWithEnvironmentHead,
+        samples: &[DecisionSample],
+        device: &Device,
+    ) -> Result<StepLoss> {
+        let forward = self.forward(model, samples, device)?;
+        let mut parts = vec![("token_accuracy", forward.token_accuracy)];
+        let total = match forward.environment {
+            Some((predicted, target)) => {
+                let environment = (predicted - target).powi_scalar(2).mean();
+                parts.push(("environment", environment.clone()));
+                forward.cross_entropy + environment * self.config.train.planner.environment_weight
+            }
+            None => forward.cross_entropy,
+        };
+        Ok(StepLoss { total, parts })
     }
 
-    fn validate(&self, model: &Planner, device: &Device) -> Result<Option<Metrics>> {
+    fn validate(&self, model: &PlannerWithEnvironmentHead, device: &Device) -> Result<Option<Metrics>> {
         let Some((corpus, ids)) = &self.validation else { return Ok(None) };
         let device = device.clone().inner();
         let loader = corpus.loader(self.config.data.episode_cache, ChunkSource::Recorded)?;
         let (mut loss, mut accuracy, mut exact, mut rows) = (0.0, 0.0, 0usize, 0usize);
+        let mut environment = ExplainedVariance::default();
         for_each_batch(&loader, ids, self.batch, |samples| {
             let n = samples.len();
-            let (l, a, matched) = self.forward(model, &samples, &device)?;
-            loss += f64::from(l.into_scalar::<f32>()) * n as f64;
-            accuracy += f64::from(a.into_scalar::<f32>()) * n as f64;
-            exact += matched.iter().filter(|&&m| m).count();
+            let forward = self.forward(model, &samples, &device)?;
+            loss += f64::from(forward.cross_entropy.into_scalar::<f32>()) * n as f64;
+            accuracy += f64::from(forward.token_accuracy.into_scalar::<f32>()) * n as f64;
+            exact += forward.exact.iter().filter(|&&m| m).count();
             rows += n;
+            if let Some((predicted, truth)) = forward.environment {
+                let width = truth.dims()[1];
+                let values = |t: Tensor<2>| t.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32");
+                environment.add(&values(predicted), &values(truth), width);
+            }
             Ok(())
         })?;
         let rows = rows.max(1) as f64;
@@ -165,9 +234,12 @@ impl PhaseModel for PlannerPhaseModel<'_> {
         metrics.insert("token_accuracy".into(), (accuracy / rows).into());
         metrics.insert("command_exact_match".into(), (exact as f64 / rows).into());
         metrics.insert("samples".into(), (rows as u64).into());
+        if let Some(r2) = environment.finish() {
+            metrics.insert("onset_environment_explained".into(), r2.into());
+        }
         // What the loop executes: greedy commands, once per held-out segment.
         let generated = generate_commands(
-            model,
+            &model.planner,
             corpus,
             self.tokenizer,
             &self.config.model,
@@ -186,7 +258,7 @@ impl PhaseModel for PlannerPhaseModel<'_> {
         Augmentation { image_shift: planner.image_shift, state_noise: planner.state_noise as f32 }
     }
 
-    fn describe(&self, model: &Planner) -> String {
+    fn describe(&self, model: &PlannerWithEnvironmentHead) -> String {
         describe(model, self.config)
     }
 }
