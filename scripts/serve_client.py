@@ -112,6 +112,10 @@ def session(url, checks):
             check(isinstance(reply, str) and f"`{key}`" in reply, f"{name}: expected a text frame naming {key}, got {reply!r}")
             good = ask(ws, decide(meta, rng))
             check(isinstance(good, dict) and "scores" in good, f"after {name}: {good!r}")
+            # A STOP ends the subtask, and the server then wants the next one planned
+            # before it decides again; which way the model decides here is its own.
+            if good["stop"]:
+                check(isinstance(ask(ws, plan(meta, rng)), dict), f"plan after a stop (after {name})")
             print(f"serve client: {name}: text frame {reply!r}, then a good decide")
         check(ask(ws, {"__ctrl__": "episode_start"}) == {"ok": True}, "episode_start")
         reply = ask(ws, decide(meta, rng))
