@@ -130,6 +130,12 @@ pub fn selector_rates(rates: &SelectorRates, factor: f64) -> ModuleLearningRate 
 /// Gives every parameter an id derived from its module path, so a rebuilt model
 /// (on resume, or in another process) pairs with a saved optimizer state.
 pub fn stable_param_ids<M: Module>(module: M) -> M {
+    stable_param_ids_under(module, &[])
+}
+
+/// [`stable_param_ids`] for a module that sits at `root` (its path's names, outermost
+/// first) of a larger one, so each id is the one the whole would give it.
+pub fn stable_param_ids_under<M: Module>(module: M, root: &[&str]) -> M {
     struct Ids(Vec<String>);
     impl ModuleMapper for Ids {
         fn enter_module(&mut self, name: &str, _container: &str) {
@@ -143,7 +149,7 @@ pub fn stable_param_ids<M: Module>(module: M) -> M {
             Param::from_mapped_value(ParamId::from(path_id(&self.0.join("."))), tensor, mapper)
         }
     }
-    module.map(&mut Ids(Vec::new()))
+    module.map(&mut Ids(root.iter().map(|&name| name.to_owned()).collect()))
 }
 
 /// FNV-1a of the path, a fixed function across builds and platforms.

@@ -31,7 +31,7 @@ use crate::export::{BundleSource, POLICY_DIR};
 use crate::generation::{generate_commands, segment_onsets};
 use crate::loss::{SelectorTargets, selector_loss, stop_head_loss};
 use crate::offline::{OfflineAccumulator, OfflineMetrics};
-use crate::optim::{selector_rates, stable_param_ids};
+use crate::optim::{selector_rates, stable_param_ids, stable_param_ids_under};
 use crate::pretrain::ExplainedVariance;
 use crate::trainer::{PhaseContext, PhaseModel, StepLoss, TOKENIZER, for_each_batch};
 
@@ -138,6 +138,18 @@ struct PlannerForward {
     environment: Option<(Tensor<2>, Tensor<2>)>,
 }
 
+/// Parameter ids for the planner phase's model: the planner's are those of the planner
+/// alone, as before the phase held it in [`PlannerWithEnvironmentHead`], so a planner phase
+/// saved then resumes with its optimizer state; the head's follow its path in the wrapper.
+fn planner_param_ids(model: PlannerWithEnvironmentHead) -> PlannerWithEnvironmentHead {
+    PlannerWithEnvironmentHead {
+        planner: stable_param_ids(model.planner),
+        environment_head: model
+            .environment_head
+            .map(|head| stable_param_ids_under(head, &["environment_head"])),
+    }
+}
+
 /// The module the planner phase trains, from the run's preset.
 pub fn planner_module_config(config: &RunConfig) -> PlannerWithEnvironmentHeadConfig {
     let environment_dim =
@@ -164,16 +176,26 @@ impl PhaseModel for PlannerPhaseModel<'_> {
             PlannerMode::Full => planner,
             PlannerMode::Lora => planner.with_lora(&self.config.model.lora),
         };
-        Ok(stable_param_ids(self.module.init_with(planner, device)))
+        Ok(planner_param_ids(self.module.init_with(planner, device)))
     }
 
     fn load(&self, device: &Device, weights: &Path) -> Result<PlannerWithEnvironmentHead> {
         let mut model = self.module.init_with(self.structure(device), device);
         load_module(&mut model.planner, weights)?;
         if let Some(head) = &mut model.environment_head {
-            load_module(head, &weights.with_file_name(PLANNER_ENVIRONMENT_HEAD))?;
+            let path = weights.with_file_name(PLANNER_ENVIRONMENT_HEAD);
+            if !path.is_file() {
+                return Err(TrainError::checkpoint(
+                    weights.parent().unwrap_or(weights),
+                    format!(
+                        "holds no {PLANNER_ENVIRONMENT_HEAD}: it was trained with \
+                         `train.planner.environment_weight` = 0, which resuming it must keep"
+                    ),
+                ));
+            }
+            load_module(head, &path)?;
         }
-        Ok(stable_param_ids(model))
+        Ok(planner_param_ids(model))
     }
 
     fn save(&self, model: &PlannerWithEnvironmentHead, weights: &Path) -> Result<()> {
@@ -773,6 +795,33 @@ mod tests {
         let mut count = Count(0);
         module.visit(&mut count);
         count.0
+    }
+
+    fn ids<M: Module>(module: &M) -> Vec<burn::module::ParamId> {
+        struct Ids(Vec<burn::module::ParamId>);
+        impl ModuleVisitor for Ids {
+            fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+                self.0.push(param.id);
+            }
+        }
+        let mut ids = Ids(Vec::new());
+        module.visit(&mut ids);
+        ids.0
+    }
+
+    #[test]
+    fn the_planner_keeps_its_own_parameter_ids_inside_the_planner_phase_model() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/mini.toml");
+        let config = RunConfig::load(&path, &["train.planner.environment_weight=1".into()]).unwrap();
+        let device = Device::flex();
+        let planner = config.model.planner_config().init(&device);
+        let alone = ids(&stable_param_ids(planner.clone()));
+        let model = planner_param_ids(planner_module_config(&config).init_with(planner, &device));
+        // A planner-phase optimizer state saved before the head existed keys the planner's
+        // moments by these ids.
+        assert_eq!(ids(&model.planner), alone);
+        let head = ids(model.environment_head.as_ref().expect("the head is on"));
+        assert!(!head.is_empty() && head.iter().all(|id| !alone.contains(id)), "the head's ids are its own");
     }
 
     #[test]
