@@ -12,9 +12,7 @@ use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 use sparkvla_data::SampleId;
 use sparkvla_data::loader::{Augmentation, ChunkSource, DecisionSample};
 use sparkvla_model::context::Commands;
-use sparkvla_model::planner::{
-    Planner, PlannerConfig, PlannerWithEnvironmentHead, PlannerWithEnvironmentHeadConfig,
-};
+use sparkvla_model::planner::{Planner, PlannerWithEnvironmentHead, PlannerWithEnvironmentHeadConfig};
 use sparkvla_model::tokenizer::CommandTokenizer;
 use sparkvla_model::weights::{
     load_module, load_planner, load_selector_weights, save_module, save_selector_weights,
@@ -46,7 +44,6 @@ pub const PLANNER_ENVIRONMENT_HEAD: &str = "environment_head.safetensors";
 #[derive(Debug)]
 pub struct PlannerPhaseModel<'a> {
     config: &'a RunConfig,
-    planner: PlannerConfig,
     module: PlannerWithEnvironmentHeadConfig,
     tokenizer: &'a CommandTokenizer,
     validation: Option<(&'a Corpus, Vec<SampleId>)>,
@@ -59,7 +56,6 @@ impl<'a> PlannerPhaseModel<'a> {
         let config = context.config;
         Ok(Self {
             config,
-            planner: config.model.planner_config(),
             module: planner_module_config(config),
             tokenizer: context.tokenizer,
             validation: context.validation.map(|v| (v, v.spread(config.train.validation_samples))),
@@ -68,7 +64,7 @@ impl<'a> PlannerPhaseModel<'a> {
     }
 
     fn structure(&self, device: &Device) -> Planner {
-        let planner = self.planner.init(device);
+        let planner = self.module.planner.init(device);
         match self.config.train.planner.mode {
             PlannerMode::Full => planner,
             PlannerMode::Lora => planner.with_lora(&self.config.model.lora),
@@ -166,7 +162,7 @@ impl PhaseModel for PlannerPhaseModel<'_> {
             // `init` already started the pretraining phase.
             crate::pretrain::pretrained_planner(self.config, device)?
         } else {
-            let mut planner = self.planner.init(device);
+            let mut planner = self.module.planner.init(device);
             if init != "scratch" {
                 load_planner(&mut planner, Path::new(init))?;
             }
@@ -244,9 +240,7 @@ impl PhaseModel for PlannerPhaseModel<'_> {
             exact += forward.exact.iter().filter(|&&m| m).count();
             rows += n;
             if let Some((predicted, truth)) = forward.environment {
-                let width = truth.dims()[1];
-                let values = |t: Tensor<2>| t.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32");
-                environment.add(&values(predicted), &values(truth), width);
+                environment.add_tensors(predicted, truth);
             }
             Ok(())
         })?;

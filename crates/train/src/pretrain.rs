@@ -137,6 +137,13 @@ impl ExplainedVariance {
         self.rows += target.len() / width.max(1);
     }
 
+    /// Adds a batch's `[n, width]` predictions and targets, as tensors.
+    pub fn add_tensors(&mut self, predicted: Tensor<2>, target: Tensor<2>) {
+        let width = target.dims()[1];
+        let values = |t: Tensor<2>| t.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32");
+        self.add(&values(predicted), &values(target), width);
+    }
+
     /// The R², or `None` before any row or when the targets do not vary.
     pub fn finish(&self) -> Option<f64> {
         let n = self.rows as f64;
@@ -246,9 +253,7 @@ impl PhaseModel for PretrainPhaseModel<'_> {
             target += f64::from(r.squared_target.into_scalar::<f32>());
             count += r.count;
             if let Some((predicted, truth)) = r.environment {
-                let width = truth.dims()[1];
-                let values = |t: Tensor<2>| t.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32");
-                environment.add(&values(predicted), &values(truth), width);
+                environment.add_tensors(predicted, truth);
             }
             Ok(())
         })?;
