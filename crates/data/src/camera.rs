@@ -1,7 +1,8 @@
 //! Decoded camera images, whatever the feature's storage: PNG in the parquet (LeRobot's
-//! `image` features) or frames of an mp4 (`video` features, [`crate::video`]).
+//! `image` features, decoded by [`crate::codec`]) or frames of an mp4 (`video` features,
+//! [`crate::video`]).
 
-use image::{RgbImage, imageops};
+use crate::codec::{self, CodecError, Rgb8Image};
 
 /// How a camera feature is stored.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -31,15 +32,14 @@ pub struct CameraImage {
 }
 
 impl CameraImage {
-    /// The image resized to `side × side` as imported camera frames are ([`fit`]); one of
-    /// that size is returned as it is.
+    /// The image resized to `side × side` as imported camera frames are
+    /// ([`Rgb8Image::resized`]); one of that size is returned as it is.
     pub fn fit_square(self, side: u32) -> Self {
         if self.width == side && self.height == side {
             return self;
         }
-        let image = RgbImage::from_raw(self.width, self.height, self.rgb).expect("width × height × 3 bytes");
-        let fitted = fit(image, side, side);
-        Self { camera: self.camera, height: side, width: side, rgb: fitted.into_raw() }
+        let fitted = Rgb8Image { width: self.width, height: self.height, rgb: self.rgb }.resized(side, side);
+        Self { camera: self.camera, height: side, width: side, rgb: fitted.rgb }
     }
 
     /// The image translated by `(dx, dy)` pixels (positive: content moves right and down),
@@ -63,36 +63,15 @@ impl CameraImage {
     }
 }
 
-/// Resizes to `width × height` (bilinear); a frame already of that size is kept.
-pub fn fit(image: RgbImage, width: u32, height: u32) -> RgbImage {
-    if image.width() == width && image.height() == height {
-        image
-    } else {
-        imageops::resize(&image, width, height, imageops::FilterType::Triangle)
-    }
+/// Decodes PNG bytes into RGB8 ([`codec::decode_png`]).
+pub fn decode_png(camera: &str, bytes: &[u8]) -> Result<CameraImage, CodecError> {
+    let image = codec::decode_png(bytes)?;
+    Ok(CameraImage { camera: camera.to_string(), height: image.height, width: image.width, rgb: image.rgb })
 }
 
-/// Decodes PNG bytes into RGB8.
-pub fn decode_png(camera: &str, bytes: &[u8]) -> Result<CameraImage, image::ImageError> {
-    let image = image::load_from_memory_with_format(bytes, image::ImageFormat::Png)?.into_rgb8();
-    Ok(CameraImage {
-        camera: camera.to_string(),
-        height: image.height(),
-        width: image.width(),
-        rgb: image.into_raw(),
-    })
-}
-
-/// Encodes RGB8 (`[height, width, 3]`) as PNG.
-pub fn encode_png(width: u32, height: u32, rgb: &[u8]) -> Result<Vec<u8>, image::ImageError> {
-    let mut out = Vec::new();
-    let encoder = image::codecs::png::PngEncoder::new_with_quality(
-        &mut out,
-        image::codecs::png::CompressionType::Fast,
-        image::codecs::png::FilterType::Sub,
-    );
-    image::ImageEncoder::write_image(encoder, rgb, width, height, image::ExtendedColorType::Rgb8)?;
-    Ok(out)
+/// Encodes RGB8 (`[height, width, 3]`) as PNG ([`Rgb8Image::encode_png`]).
+pub fn encode_png(width: u32, height: u32, rgb: &[u8]) -> Result<Vec<u8>, CodecError> {
+    codec::encode_png(width, height, rgb)
 }
 
 #[cfg(test)]

@@ -126,7 +126,7 @@ pub enum DataError {
         at: Origin,
         /// The cause.
         #[source]
-        source: Box<image::ImageError>,
+        source: Box<crate::codec::CodecError>,
     },
     /// Content that reads but breaks a rule of the format or of the labels.
     #[error("{at}: {reason}")]

@@ -13,6 +13,7 @@
 //! - [`video`]: camera frames stored as video (AV1 / H.264 / HEVC mp4), decoded by FFmpeg.
 
 pub mod camera;
+pub mod codec;
 pub mod error;
 pub mod files;
 pub mod ids;

@@ -3,14 +3,10 @@
 //! so a corrupt message is an error, never a panic or an out-of-memory.
 
 use super::messages::{CompressedImage, Image};
-use image::{ImageFormat, RgbImage};
-use std::io::Cursor;
-
-/// Largest side accepted, in pixels.
-pub const MAX_SIDE: u32 = 8192;
+use crate::codec::{self, MAX_SIDE, Rgb8Image};
 
 /// Decodes a raw image.
-pub fn decode_raw(message: &Image) -> Result<RgbImage, String> {
+pub fn decode_raw(message: &Image) -> Result<Rgb8Image, String> {
     let (w, h) = (message.width, message.height);
     if w == 0 || h == 0 || w > MAX_SIDE || h > MAX_SIDE {
         return Err(format!("image size {w}×{h} outside 1..={MAX_SIDE}"));
@@ -42,34 +38,26 @@ pub fn decode_raw(message: &Image) -> Result<RgbImage, String> {
             _ => line.iter().for_each(|&v| rgb.extend_from_slice(&[v, v, v])),
         }
     }
-    RgbImage::from_raw(w, h, rgb).ok_or_else(|| "pixel buffer size mismatch".to_string())
+    Rgb8Image::new(w, h, rgb).map_err(|e| e.to_string())
 }
 
 /// Decodes a compressed image; the format string names the codec (`jpeg`, `png`, or a ROS
 /// `"bgr8; jpeg compressed bgr8"` form).
-pub fn decode_compressed(message: &CompressedImage) -> Result<RgbImage, String> {
+pub fn decode_compressed(message: &CompressedImage) -> Result<Rgb8Image, String> {
     let format = message.format.to_ascii_lowercase();
-    let codec = if format.contains("jpeg") || format.contains("jpg") {
-        ImageFormat::Jpeg
+    let decoded = if format.contains("jpeg") || format.contains("jpg") {
+        codec::decode_jpeg(&message.data)
     } else if format.contains("png") {
-        ImageFormat::Png
+        codec::decode_png(&message.data)
     } else {
         return Err(format!("compressed image format {:?} is not supported (jpeg, png)", message.format));
     };
-    let mut reader = image::ImageReader::with_format(Cursor::new(&message.data), codec);
-    let mut limits = image::Limits::default();
-    limits.max_image_width = Some(MAX_SIDE);
-    limits.max_image_height = Some(MAX_SIDE);
-    limits.max_alloc = Some(512 * 1024 * 1024);
-    reader.limits(limits);
-    let decoded = reader.decode().map_err(|e| format!("{codec:?}: {e}"))?;
-    Ok(decoded.into_rgb8())
+    decoded.map_err(|e| e.to_string())
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::camera::fit;
     use proptest::prelude::*;
 
     fn cases(default: u32) -> u32 {
@@ -86,7 +74,7 @@ mod tests {
             data: vec![1, 2, 3, 4, 5, 6],
             ..Image::default()
         };
-        assert_eq!(decode_raw(&bgr).unwrap().into_raw(), vec![3, 2, 1, 6, 5, 4]);
+        assert_eq!(decode_raw(&bgr).unwrap().rgb, vec![3, 2, 1, 6, 5, 4]);
         let mono = Image {
             width: 1,
             height: 2,
@@ -95,7 +83,7 @@ mod tests {
             data: vec![9, 0, 0, 0, 7],
             ..Image::default()
         };
-        assert_eq!(decode_raw(&mono).unwrap().into_raw(), vec![9, 9, 9, 7, 7, 7]);
+        assert_eq!(decode_raw(&mono).unwrap().rgb, vec![9, 9, 9, 7, 7, 7]);
     }
 
     #[test]
@@ -115,18 +103,19 @@ mod tests {
 
     #[test]
     fn png_and_jpeg_decode_and_resize() {
-        let source = RgbImage::from_fn(8, 6, |x, y| image::Rgb([x as u8 * 30, y as u8 * 40, 100]));
-        for (format, codec) in [("png", ImageFormat::Png), ("jpeg", ImageFormat::Jpeg)] {
-            let mut data = Vec::new();
-            source.write_to(&mut Cursor::new(&mut data), codec).unwrap();
+        let source = Rgb8Image::from_fn(8, 6, |x, y| [x as u8 * 30, y as u8 * 40, 100]);
+        for (format, data) in
+            [("png", source.encode_png().unwrap()), ("jpeg", source.encode_jpeg(90).unwrap())]
+        {
             let decoded = decode_compressed(&CompressedImage {
                 format: format.into(),
                 data,
                 ..CompressedImage::default()
             })
             .unwrap();
-            assert_eq!(decoded.dimensions(), (8, 6));
-            assert_eq!(fit(decoded, 4, 3).dimensions(), (4, 3));
+            assert_eq!((decoded.width, decoded.height), (8, 6));
+            let fitted = decoded.resized(4, 3);
+            assert_eq!((fitted.width, fitted.height, fitted.rgb.len()), (4, 3, 36));
         }
     }
 
@@ -151,10 +140,9 @@ mod tests {
             flips in proptest::collection::vec((any::<usize>(), any::<u8>()), 1..6),
             jpeg in any::<bool>(),
         ) {
-            let source = RgbImage::from_fn(12, 9, |x, y| image::Rgb([x as u8 * 20, y as u8 * 25, 7]));
-            let (codec, format) = if jpeg { (ImageFormat::Jpeg, "jpeg") } else { (ImageFormat::Png, "png") };
-            let mut data = Vec::new();
-            source.write_to(&mut Cursor::new(&mut data), codec).unwrap();
+            let source = Rgb8Image::from_fn(12, 9, |x, y| [x as u8 * 20, y as u8 * 25, 7]);
+            let (mut data, format) =
+                if jpeg { (source.encode_jpeg(75).unwrap(), "jpeg") } else { (source.encode_png().unwrap(), "png") };
             for (at, value) in flips {
                 let n = data.len();
                 data[at % n] = value;

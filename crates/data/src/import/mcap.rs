@@ -13,11 +13,9 @@ use super::messages::{
     CompressedImage, Encoding, Float32MultiArray, Float64MultiArray, Image, JointState, MessageType,
     StringMsg, decode, decode_with_bytes,
 };
-use crate::camera::fit;
 use crate::error::{DataError, Origin, Result, collect_in_order};
 use crate::keys;
 use crate::lerobot::{CameraSpec, DatasetSpec, DatasetWriter, Episode, SegmentSpec};
-use crate::loader::encode_png;
 use crate::video::VideoCodec;
 use rayon::prelude::*;
 use std::collections::{BTreeMap, HashMap};
@@ -598,9 +596,8 @@ impl<'a> McapImporter<'a> {
                 .map_err(|reason| {
                     DataError::invalid(at(), format!("{}: {reason}", at_time(stream.times[m], first)))
                 })?;
-                let fitted = fit(decoded, camera.width, camera.height);
-                encode_png(camera.width, camera.height, fitted.as_raw())
-                    .map_err(|source| DataError::Image { at: at(), source: Box::new(source) })
+                let fitted = decoded.resized(camera.width, camera.height);
+                fitted.encode_png().map_err(|source| DataError::Image { at: at(), source: Box::new(source) })
             }))?;
             images.push(frames_png);
         }

@@ -6,8 +6,8 @@ use super::map::{CameraStream, EpisodeRule, EventRules, McapMap, VectorStream};
 use super::messages::{
     CompressedImage, Float64MultiArray, Header, Image, JointState, StringMsg, Time, encode_cdr,
 };
+use crate::codec::Rgb8Image;
 use crate::record::RecordKind;
-use image::{ImageFormat, RgbImage};
 use mcap::records::MessageHeader;
 use std::collections::BTreeMap;
 use std::io::Cursor;
@@ -65,19 +65,19 @@ pub fn action_value(i: usize, d: usize) -> f64 {
 }
 
 /// A camera frame whose first pixel encodes the frame number, for checking resampling.
-pub fn camera_frame(size: u32, k: usize, camera: usize) -> RgbImage {
-    RgbImage::from_fn(size, size, |x, y| {
+pub fn camera_frame(size: u32, k: usize, camera: usize) -> Rgb8Image {
+    Rgb8Image::from_fn(size, size, |x, y| {
         if x < size / 2 && y < size / 2 {
-            image::Rgb([(k % 256) as u8, (camera * 80) as u8, 0])
+            [(k % 256) as u8, (camera * 80) as u8, 0]
         } else {
             // Texture, so compressed frames are as large as camera frames are.
             let noise =
                 crate::labels::jitter::splitmix64(u64::from(x) | u64::from(y) << 16 | (k as u64) << 32);
-            image::Rgb([
+            [
                 (x * 7) as u8 ^ (noise as u8 & 0x3f),
                 (y * 5) as u8 ^ ((noise >> 8) as u8 & 0x3f),
                 (noise >> 16) as u8,
-            ])
+            ]
         }
     })
 }
@@ -159,8 +159,8 @@ pub fn messages(spec: &RecordingSpec) -> Result<Vec<TimedMessage>, String> {
             let t = ns(k as f64 / spec.camera_hz);
             let frame = camera_frame(spec.image_size, k, c);
             let payload = if spec.compressed {
-                let mut data = Vec::new();
-                frame.write_to(&mut Cursor::new(&mut data), ImageFormat::Jpeg).map_err(|e| e.to_string())?;
+                // Quality 75, what camera drivers' JPEG streams commonly use.
+                let data = frame.encode_jpeg(75).map_err(|e| e.to_string())?;
                 encode_cdr(&CompressedImage { header: stamp(t), format: "jpeg".into(), data })?
             } else {
                 let size = spec.image_size;
@@ -171,7 +171,7 @@ pub fn messages(spec: &RecordingSpec) -> Result<Vec<TimedMessage>, String> {
                     encoding: "rgb8".into(),
                     is_bigendian: 0,
                     step: size * 3,
-                    data: frame.into_raw(),
+                    data: frame.rgb,
                 })?
             };
             out.push((camera_topic(c), t, payload));

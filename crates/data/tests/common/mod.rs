@@ -73,10 +73,7 @@ fn list(values: Vec<f32>, dim: usize) -> ArrayRef {
 }
 
 fn png(value: u8) -> Vec<u8> {
-    let mut out = Vec::new();
-    let img = image::RgbImage::from_pixel(4, 4, image::Rgb([value, 255 - value, 7]));
-    img.write_to(&mut std::io::Cursor::new(&mut out), image::ImageFormat::Png).unwrap();
-    out
+    sparkvla_data::codec::Rgb8Image::from_fn(4, 4, |_, _| [value, 255 - value, 7]).encode_png().unwrap()
 }
 
 fn images(episode: usize, length: usize) -> ArrayRef {
