@@ -70,6 +70,9 @@ fn collect_train_and_evaluate_in_the_simulator_with_resume_and_merge() {
         // before the selector.
         "train.pretrain.environment_weight=1".into(),
         "train.planner.environment_weight=1".into(),
+        // Half the planner's rows ask where an object is, answered from that state.
+        "train.planner.question_share=0.5".into(),
+        "train.planner.scene_questions=configs/scene.robocerebra-mini.toml".into(),
     ];
     let args = train_mini_args(&sets);
     ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
@@ -77,6 +80,12 @@ fn collect_train_and_evaluate_in_the_simulator_with_resume_and_merge() {
     // selector phase above loaded them as a plain planner.
     let planner_checkpoint = run.join("planner/checkpoints/step-0000002");
     assert!(planner_checkpoint.join("environment_head.safetensors").is_file());
+    // The run's vocabulary holds the questions' and answers' words.
+    let tokenizer: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("tokenizer.json")).unwrap()).unwrap();
+    for word in ["where", "is", "hand", "table", "compartment"] {
+        assert!(tokenizer["model"]["vocab"].get(word).is_some(), "{word} is not in the vocabulary");
+    }
 
     // The selector with its trained planner on two conditions, one case each.
     let eval = dir.path().join("eval");

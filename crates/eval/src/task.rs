@@ -491,4 +491,51 @@ mod tests {
             assert!(!last.command().contains("from"));
         }
     }
+
+    /// The planner's scene questions name the places the predicates test: every spot
+    /// `is_in` accepts (compartment and drawer centres and corners, drawers closed, half and
+    /// fully open) answers with its own place, unless `is_hidden` says no camera sees it.
+    #[test]
+    fn the_scene_question_regions_are_the_suites_places() {
+        use sparkvla_train::questions::SceneQuestions;
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../configs/scene.robocerebra-mini.toml");
+        let questions = SceneQuestions::load(&path).unwrap();
+        let bound = questions.bind(&crate::sim::environment_names(), &path, &path).unwrap();
+        let names: Vec<&str> = OBJECTS.iter().map(|o| o.name).collect();
+        assert_eq!(bound.objects(), names);
+        let corners = |[x, y, z]: [f64; 3], [hx, hy]: [f64; 2]| {
+            let (dx, dy) = (0.9 * hx, 0.9 * hy);
+            [[x, y, z], [x - dx, y - dy, z], [x + dx, y + dy, z], [x - dx, y + dy, z], [x + dx, y - dy, z]]
+        };
+        for c in 0..COMPARTMENTS.len() {
+            for spot in corners(scene::compartment_centre(c), scene::COMPARTMENT_HALF) {
+                let w = world([spot, AWAY, AWAY, AWAY], [0.0; 2], None);
+                assert!(is_in(&w, 0, Place::Compartment(c)));
+                let expected = format!("in the {} compartment", COMPARTMENTS[c]);
+                assert_eq!(bound.answers(&w.environment_state())[0].as_deref(), Some(expected.as_str()));
+            }
+        }
+        for d in 0..DRAWERS.len() {
+            for opening in [0.0, 0.5 * scene::DRAWER_TRAVEL + 0.01, scene::DRAWER_TRAVEL] {
+                let mut drawers = [0.0; 2];
+                drawers[d] = opening;
+                for spot in corners(scene::drawer_centre(d, opening), scene::DRAWER_HALF) {
+                    let w = world([spot, AWAY, AWAY, AWAY], drawers, None);
+                    assert!(is_in(&w, 0, Place::Drawer(d)));
+                    let expected = format!("in the {} drawer", DRAWERS[d]);
+                    let answer = bound.answers(&w.environment_state())[0].clone();
+                    if is_hidden(&w, 0) {
+                        assert_eq!(answer, None, "drawer {d} at {opening}");
+                    } else {
+                        assert_eq!(answer.as_deref(), Some(expected.as_str()), "drawer {d} at {opening}");
+                    }
+                }
+            }
+        }
+        let w = world([AWAY; 4], [0.0; 2], Some(Grip::Object(2)));
+        let answers = bound.answers(&w.environment_state());
+        assert_eq!(answers[0].as_deref(), Some("on the table"));
+        assert_eq!(answers[2].as_deref(), Some("in the hand"));
+    }
 }

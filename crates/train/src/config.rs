@@ -196,6 +196,12 @@ pub struct PlannerPhase {
     /// from the state that predicts the command's first word, beside the cross-entropy;
     /// 0 turns it off.
     pub environment_weight: f64,
+    /// Share of the training rows that ask a scene question instead of the onset's command
+    /// ([`crate::questions`]); 0 turns them off.
+    pub question_share: f64,
+    /// The scene-question file (regions and answers) the question rows are built from; empty
+    /// when `question_share` is 0.
+    pub scene_questions: PathBuf,
 }
 
 /// `[train.selector]`.
@@ -247,6 +253,8 @@ pub const KEYS_ADDED_LATER: &[(&str, &str)] = &[
     ("train.planner.image_shift", "0"),
     ("train.planner.state_noise", "0.0"),
     ("train.planner.environment_weight", "0.0"),
+    ("train.planner.question_share", "0.0"),
+    ("train.planner.scene_questions", "\"\""),
 ];
 
 impl RunConfig {
@@ -396,6 +404,8 @@ impl RunConfig {
                     image_shift: 0,
                     state_noise: 0.0,
                     environment_weight: 0.0,
+                    question_share: 0.0,
+                    scene_questions: PathBuf::new(),
                 },
                 selector: SelectorPhase {
                     optimization,
@@ -530,6 +540,26 @@ impl RunConfig {
                 return invalid("train.planner.state_noise", format!("{noise} must be ≥ 0"));
             }
             environment_weight("train.planner.environment_weight", train.planner.environment_weight)?;
+            let share = train.planner.question_share;
+            if !(0.0..1.0).contains(&share) {
+                return invalid("train.planner.question_share", format!("{share} is outside [0, 1)"));
+            }
+            if share > 0.0 {
+                if self.model.environment_dim == 0 {
+                    return invalid(
+                        "train.planner.question_share",
+                        "is positive but `model.environment_dim` is 0: questions are answered from the simulator state"
+                            .into(),
+                    );
+                }
+                if train.planner.scene_questions.as_os_str().is_empty() {
+                    return invalid(
+                        "train.planner.scene_questions",
+                        "is empty, but `train.planner.question_share` asks for scene questions".into(),
+                    );
+                }
+                crate::questions::SceneQuestions::load(&train.planner.scene_questions)?;
+            }
         }
         if train.phases.contains(&Phase::Selector) {
             let s = &train.selector;
@@ -734,10 +764,26 @@ mod tests {
             ("train.planner.image_shift=32", "train.planner.image_shift"),
             ("train.planner.state_noise=-0.1", "train.planner.state_noise"),
             ("train.planner.environment_weight=-1", "train.planner.environment_weight"),
+            ("train.planner.question_share=1", "train.planner.question_share"),
+            ("train.planner.question_share=0.25", "train.planner.scene_questions"),
         ] {
             let message = load(&[set]).unwrap_err().to_string();
             assert!(message.contains(field), "{set}: {message}");
         }
+        // The scene-question file is read up front: a missing one is named before any compute.
+        let missing =
+            ["train.planner.question_share=0.25", "train.planner.scene_questions=configs/none.toml"];
+        let message = load(&missing).unwrap_err().to_string();
+        assert!(message.contains("configs/none.toml"), "{message}");
+        let shipped = format!(
+            "train.planner.scene_questions={}/../../configs/scene.robocerebra-mini.toml",
+            env!("CARGO_MANIFEST_DIR")
+        );
+        assert!(load(&["train.planner.question_share=0.25", &shipped]).is_ok());
+        let message = load(&["train.planner.question_share=0.25", &shipped, "model.environment_dim=0"])
+            .unwrap_err()
+            .to_string();
+        assert!(message.contains("train.planner.question_share"), "{message}");
         // Simulator state is needed only where something reads it.
         for set in [
             "train.pretrain.environment_weight=1",

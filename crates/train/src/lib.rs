@@ -28,6 +28,7 @@ pub mod offline;
 pub mod optim;
 pub mod phases;
 pub mod pretrain;
+pub mod questions;
 pub mod trainer;
 
 pub use config::{Phase, RunConfig};

@@ -2,6 +2,7 @@
 //! stop-aware ranking loss on top of the frozen planner (the pretraining phase before
 //! them is [`crate::pretrain`]).
 
+use std::borrow::Cow;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
@@ -31,6 +32,7 @@ use crate::loss::{SelectorTargets, selector_loss, stop_head_loss};
 use crate::offline::{OfflineAccumulator, OfflineMetrics};
 use crate::optim::{selector_rates, stable_param_ids, stable_param_ids_under};
 use crate::pretrain::ExplainedVariance;
+use crate::questions::{QuestionRows, SceneQuestions};
 use crate::trainer::{PhaseContext, PhaseModel, StepLoss, TOKENIZER, for_each_batch};
 
 type Metrics = serde_json::Map<String, serde_json::Value>;
@@ -48,19 +50,51 @@ pub struct PlannerPhaseModel<'a> {
     tokenizer: &'a CommandTokenizer,
     validation: Option<(&'a Corpus, Vec<SampleId>)>,
     batch: usize,
+    /// Scene-question rows of the training and the held-out corpus, when
+    /// `train.planner.question_share` is on.
+    questions: Option<(QuestionRows, Option<QuestionRows>)>,
 }
 
 impl<'a> PlannerPhaseModel<'a> {
     /// Checks the phase's inputs.
     pub fn prepare(context: &PhaseContext<'a>) -> Result<Self> {
         let config = context.config;
+        let planner = &config.train.planner;
+        let questions = if planner.question_share > 0.0 {
+            let file = SceneQuestions::load(&planner.scene_questions)?;
+            let rows = |corpus: &Corpus| {
+                QuestionRows::new(
+                    &file,
+                    &planner.scene_questions,
+                    corpus,
+                    planner.question_share,
+                    config.train.seed,
+                )
+            };
+            Some((rows(context.corpus)?, context.validation.map(rows).transpose()?))
+        } else {
+            None
+        };
         Ok(Self {
             config,
             module: planner_module_config(config),
             tokenizer: context.tokenizer,
             validation: context.validation.map(|v| (v, v.spread(config.train.validation_samples))),
             batch: context.optimization().batch / context.optimization().accumulation,
+            questions,
         })
+    }
+
+    /// The training rows of `samples`: the share `train.planner.question_share` of them
+    /// asks where an object is in the sample's own frame instead of the onset's command.
+    fn training_rows<'s>(&self, samples: &'s [DecisionSample]) -> Cow<'s, [DecisionSample]> {
+        let Some((rows, _)) = &self.questions else { return Cow::Borrowed(samples) };
+        Cow::Owned(
+            samples
+                .iter()
+                .map(|s| rows.ask(s, false).map_or_else(|| s.clone(), |qa| as_question(s, qa)))
+                .collect(),
+        )
     }
 
     fn structure(&self, device: &Device) -> Planner {
@@ -120,6 +154,21 @@ impl<'a> PlannerPhaseModel<'a> {
             environment,
         })
     }
+}
+
+/// `sample` turned into a scene-question row: its own frame, state and simulator state as
+/// the "onset" the planner reads, the question as the instruction, no history, the answer
+/// as the target.
+fn as_question(sample: &DecisionSample, (question, answer): (String, String)) -> DecisionSample {
+    let mut row = sample.clone();
+    row.onset.frame = sample.sample.t;
+    row.onset.images = sample.images.clone();
+    row.onset.state = sample.state.clone();
+    row.onset.environment = sample.environment.clone();
+    row.instruction = question;
+    row.history.clear();
+    row.command = answer;
+    row
 }
 
 /// What the planner phase computes on one batch.
@@ -213,7 +262,7 @@ impl PhaseModel for PlannerPhaseModel<'_> {
         samples: &[DecisionSample],
         device: &Device,
     ) -> Result<StepLoss> {
-        let forward = self.forward(model, samples, device)?;
+        let forward = self.forward(model, &self.training_rows(samples), device)?;
         let mut parts = vec![("token_accuracy", forward.token_accuracy)];
         let total = match forward.environment {
             Some((predicted, target)) => {
@@ -232,7 +281,18 @@ impl PhaseModel for PlannerPhaseModel<'_> {
         let loader = corpus.loader(self.config.data.episode_cache, ChunkSource::Recorded)?;
         let (mut loss, mut accuracy, mut exact, mut rows) = (0.0, 0.0, 0usize, 0usize);
         let mut environment = ExplainedVariance::default();
+        let held_out_questions = self.questions.as_ref().and_then(|(_, v)| v.as_ref());
+        let (mut answered, mut asked) = (0usize, 0usize);
         for_each_batch(&loader, ids, self.batch, |samples| {
+            if let Some(rows) = held_out_questions {
+                let questions: Vec<_> =
+                    samples.iter().filter_map(|s| rows.ask(s, true).map(|qa| as_question(s, qa))).collect();
+                if !questions.is_empty() {
+                    let forward = self.forward(model, &questions, &device)?;
+                    answered += forward.exact.iter().filter(|&&m| m).count();
+                    asked += questions.len();
+                }
+            }
             let n = samples.len();
             let forward = self.forward(model, &samples, &device)?;
             loss += f64::from(forward.cross_entropy.into_scalar::<f32>()) * n as f64;
@@ -252,6 +312,10 @@ impl PhaseModel for PlannerPhaseModel<'_> {
         metrics.insert("samples".into(), (rows as u64).into());
         if let Some(r2) = environment.finish() {
             metrics.insert("onset_environment_explained".into(), r2.into());
+        }
+        if asked > 0 {
+            // Teacher-forced, one question per held-out sample about an object its frame shows.
+            metrics.insert("scene_question_exact".into(), (answered as f64 / asked as f64).into());
         }
         // What the loop executes: greedy commands, once per held-out segment.
         let generated = generate_commands(

@@ -36,6 +36,7 @@ pub use crate::micro_batch::StepLoss;
 use crate::optim::{adamw, add_grads, clip_global_norm, schedule_factor};
 use crate::phases::{PlannerPhaseModel, SelectorPhaseModel};
 use crate::pretrain::PretrainPhaseModel;
+use crate::questions::{SceneQuestions, environment_names};
 
 /// The resolved configuration in a run directory.
 pub const CONFIG: &str = "config.toml";
@@ -250,6 +251,18 @@ fn run_tokenizer(
                         for entry in dataset.episodes() {
                             texts.extend(dataset.segments(entry.index).iter().map(|s| s.command.clone()));
                         }
+                    }
+                }
+                let planner = &config.train.planner;
+                if planner.question_share > 0.0 {
+                    let questions = SceneQuestions::load(&planner.scene_questions)?;
+                    for dataset in &corpus.datasets {
+                        let bound = questions.bind(
+                            &environment_names(dataset),
+                            dataset.root(),
+                            &planner.scene_questions,
+                        )?;
+                        texts.extend(questions.texts(&bound.objects()));
                     }
                 }
                 CommandTokenizer::build_word_level(
