@@ -52,11 +52,11 @@ pub struct Region {
     pub y: [f64; 2],
     /// `[min, max]` along `z`.
     pub z: [f64; 2],
-    /// An environment feature that must exceed `shown_above` for the cameras to see inside
+    /// An environment feature that must reach `shown_above` for the cameras to see inside
     /// (a drawer's opening); an object inside while it does not is never asked about.
     #[serde(default)]
     pub shown_by: Option<String>,
-    /// The value `shown_by` must exceed.
+    /// The value `shown_by` must reach.
     #[serde(default)]
     pub shown_above: f64,
 }
@@ -71,6 +71,15 @@ impl SceneQuestions {
             return Err(TrainError::config(path, "names no `regions`"));
         }
         for region in &questions.regions {
+            if region.answer.trim().is_empty() {
+                return Err(TrainError::config(path, "a region has an empty `answer`"));
+            }
+            if region.shown_by.is_none() && region.shown_above != 0.0 {
+                return Err(TrainError::config(
+                    path,
+                    format!("region \"{}\" sets `shown_above` without `shown_by`", region.answer),
+                ));
+            }
             for (axis, [low, high]) in [("x", region.x), ("y", region.y), ("z", region.z)] {
                 if !(low < high) {
                     return Err(TrainError::config(
@@ -177,6 +186,11 @@ impl BoundQuestions {
         self.objects.iter().map(|o| o.name.clone()).collect()
     }
 
+    /// The environment dimensions that flag an object as held.
+    fn held_flags(&self) -> impl Iterator<Item = usize> + '_ {
+        self.objects.iter().filter_map(|o| o.held)
+    }
+
     /// Where each object is in `environment` (the simulator state, unnormalised), or
     /// `None` for one the cameras cannot see (inside a region not shown).
     pub fn answers(&self, environment: &[f32]) -> Vec<Option<String>> {
@@ -193,7 +207,7 @@ impl BoundQuestions {
                 match self.regions.iter().find(|b| inside(&b.region)) {
                     Some(b) => {
                         let shown =
-                            b.shown_by.is_none_or(|i| f64::from(environment[i]) > b.region.shown_above);
+                            b.shown_by.is_none_or(|i| f64::from(environment[i]) >= b.region.shown_above);
                         shown.then(|| b.region.answer.clone())
                     }
                     None => Some(self.elsewhere.clone()),
@@ -232,16 +246,29 @@ pub fn draw(sample_id: u64, seed: u64, share: f64) -> Option<u64> {
 }
 
 /// The names of a dataset's `observation.environment_state` dimensions (a list, or a dict
-/// holding one list, as LeRobot writes names); empty when it records none.
-pub fn environment_names(dataset: &Dataset) -> Vec<String> {
-    let Some(feature) = dataset.info().features.get(OBS_ENV_STATE) else { return Vec::new() };
+/// holding one list, as LeRobot writes names); empty when it records none. Names that do
+/// not match the feature's width are refused: a question would read the wrong column.
+pub fn environment_names(dataset: &Dataset) -> Result<Vec<String>> {
+    let Some(feature) = dataset.info().features.get(OBS_ENV_STATE) else { return Ok(Vec::new()) };
     let list = match &feature.names {
         serde_json::Value::Object(map) if map.len() == 1 => map.values().next().cloned().unwrap_or_default(),
         other => other.clone(),
     };
-    list.as_array()
+    let names: Vec<String> = list
+        .as_array()
         .map(|names| names.iter().filter_map(|n| n.as_str().map(str::to_owned)).collect())
-        .unwrap_or_default()
+        .unwrap_or_default();
+    if names.len() != dataset.environment_dim() {
+        return Err(TrainError::config(
+            dataset.root().join("meta/info.json"),
+            format!(
+                "`{OBS_ENV_STATE}` names {} dimensions of its {}",
+                names.len(),
+                dataset.environment_dim()
+            ),
+        ));
+    }
+    Ok(names)
 }
 
 /// The question rows of a planner phase over one corpus: the file bound to each dataset,
@@ -250,6 +277,8 @@ pub fn environment_names(dataset: &Dataset) -> Vec<String> {
 pub struct QuestionRows {
     by_dataset: Vec<BoundQuestions>,
     normalizer: QuantileNormalizer,
+    /// Each dimension's normalised value of 0.5, where a held flag switches.
+    flag_threshold: Vec<f32>,
     share: f64,
     seed: u64,
 }
@@ -272,9 +301,11 @@ impl QuestionRows {
         let by_dataset = corpus
             .datasets
             .iter()
-            .map(|d| questions.bind(&environment_names(d), d.root(), source))
+            .map(|d| questions.bind(&environment_names(d)?, d.root(), source))
             .collect::<Result<_>>()?;
-        Ok(Self { by_dataset, normalizer, share, seed })
+        let mut flag_threshold = vec![0.5; normalizer.dim()];
+        normalizer.normalize(&mut flag_threshold);
+        Ok(Self { by_dataset, normalizer, flag_threshold, share, seed })
     }
 
     /// The question and answer that replace `sample`'s command row, if it is one of the
@@ -282,12 +313,25 @@ impl QuestionRows {
     pub fn ask(&self, sample: &DecisionSample, always: bool) -> Option<(String, String)> {
         let share = if always { 1.0 } else { self.share };
         let draw = draw(sample.sample.sample_id.0, self.seed, share)?;
-        let questions = self.by_dataset.get(sample.sample.dataset_index.0 as usize)?;
-        if sample.environment.len() != self.normalizer.dim() {
+        self.ask_frame(sample.sample.dataset_index.0 as usize, &sample.environment, draw)
+    }
+
+    /// A question about a frame of dataset `dataset` whose normalised simulator state is
+    /// `normalised`.
+    fn ask_frame(&self, dataset: usize, normalised: &[f32], draw: u64) -> Option<(String, String)> {
+        let questions = self.by_dataset.get(dataset)?;
+        if normalised.len() != self.normalizer.dim() {
             return None;
         }
-        let mut environment = sample.environment.clone();
+        // Positions come back from the normalised state, clamped to the run's 1–99 % range
+        // (a box edge beyond it sees the range's end). A held flag is read before the
+        // round trip: for an object held in under 1 % of the frames both quantiles are 0,
+        // and only the clamped value still tells held from not.
+        let mut environment = normalised.to_vec();
         self.normalizer.unnormalize(&mut environment);
+        for i in questions.held_flags() {
+            environment[i] = if normalised[i] >= self.flag_threshold[i] { 1.0 } else { 0.0 };
+        }
         questions.ask(&environment, draw)
     }
 }
@@ -357,6 +401,33 @@ mod tests {
         assert!((400..600).contains(&in_tray), "{in_tray}");
         let open = [0.1, 0.05, 0.035, 0.0, 0.1, 0.025, 0.15, 0.0];
         assert_eq!(bound.answers(&open)[0].as_deref(), Some("in the left drawer"));
+    }
+
+    #[test]
+    fn a_rarely_held_object_still_reads_as_held_after_normalisation() {
+        let bound = scene().bind(&names(), Path::new("d"), Path::new("s")).unwrap();
+        // Quantiles of a run where the red cube is held in under 1 % of the frames.
+        let q01 = vec![-0.4, -0.3, 0.0, -0.4, -0.3, 0.0, 0.0, 0.0];
+        let q99 = vec![0.4, 0.3, 0.2, 0.4, 0.3, 0.2, 0.15, 0.0];
+        let normalizer = QuantileNormalizer::new(q01, q99);
+        let rows = QuestionRows {
+            by_dataset: vec![bound],
+            flag_threshold: {
+                let mut t = vec![0.5; 8];
+                normalizer.normalize(&mut t);
+                t
+            },
+            normalizer,
+            share: 1.0,
+            seed: 7,
+        };
+        for (held, expected) in [(1.0, "in the hand"), (0.0, "in the left compartment")] {
+            let mut env = vec![-0.3, -0.1, 0.03, 0.0, 0.1, 0.025, 0.0, held];
+            rows.normalizer.normalize(&mut env);
+            let (_, answer) =
+                (0..64).filter_map(|d| rows.ask_frame(0, &env, d)).find(|(q, _)| q.contains("red")).unwrap();
+            assert_eq!(answer, expected);
+        }
     }
 
     #[test]

@@ -236,9 +236,11 @@ fn run_tokenizer(
     validation: Option<&Corpus>,
 ) -> Result<CommandTokenizer> {
     let path = config.train.run_dir.join(TOKENIZER);
+    let questions = question_texts(config, corpus, validation)?;
     if path.is_file() {
         let tokenizer = CommandTokenizer::from_file(&path)?;
         check_vocabulary(config, &tokenizer, &path)?;
+        check_questions(&tokenizer, &questions, &path)?;
         return Ok(tokenizer);
     }
     {
@@ -253,18 +255,7 @@ fn run_tokenizer(
                         }
                     }
                 }
-                let planner = &config.train.planner;
-                if planner.question_share > 0.0 {
-                    let questions = SceneQuestions::load(&planner.scene_questions)?;
-                    for dataset in &corpus.datasets {
-                        let bound = questions.bind(
-                            &environment_names(dataset),
-                            dataset.root(),
-                            &planner.scene_questions,
-                        )?;
-                        texts.extend(questions.texts(&bound.objects()));
-                    }
-                }
+                texts.extend(questions.iter().cloned());
                 CommandTokenizer::build_word_level(
                     texts.iter().map(String::as_str),
                     config.model.planner.state_bins,
@@ -273,9 +264,45 @@ fn run_tokenizer(
             file => CommandTokenizer::from_file(Path::new(file))?,
         };
         check_vocabulary(config, &tokenizer, &path)?;
+        check_questions(&tokenizer, &questions, &path)?;
         tokenizer.save(&path)?;
         Ok(tokenizer)
     }
+}
+
+/// Every question and answer the planner phase's scene questions can write, over the
+/// training and held-out datasets; none when `train.planner.question_share` is 0.
+fn question_texts(config: &RunConfig, corpus: &Corpus, validation: Option<&Corpus>) -> Result<Vec<String>> {
+    let planner = &config.train.planner;
+    if !(config.train.phases.contains(&Phase::Planner) && planner.question_share > 0.0) {
+        return Ok(Vec::new());
+    }
+    let questions = SceneQuestions::load(&planner.scene_questions)?;
+    let mut texts = Vec::new();
+    for dataset in std::iter::once(corpus).chain(validation).flat_map(|c| &c.datasets) {
+        let bound = questions.bind(&environment_names(dataset)?, dataset.root(), &planner.scene_questions)?;
+        texts.extend(questions.texts(&bound.objects()));
+    }
+    Ok(texts)
+}
+
+/// A tokenizer that cannot write a scene question (a run's saved one from before the
+/// questions were on, or a `tokenizer.json` without their words) is refused.
+fn check_questions(tokenizer: &CommandTokenizer, texts: &[String], path: &Path) -> Result<()> {
+    for text in texts {
+        let written = tokenizer.decode(&tokenizer.encode(text)?)?;
+        if written.split_whitespace().ne(text.to_lowercase().split_whitespace()) {
+            return Err(TrainError::config(
+                path,
+                format!(
+                    "cannot write the scene question text \"{text}\" (it reads back \"{written}\"): \
+                     the tokenizer was built without the questions' words; train a new run with \
+                     `train.planner.question_share` set from its start"
+                ),
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// The run's normaliser: the statistics of every dataset of the training labels together,

@@ -203,6 +203,25 @@ fn labels_of_another_horizon_are_refused_before_any_compute() {
 }
 
 #[test]
+fn scene_questions_on_datasets_without_simulator_state_are_refused_before_any_compute() {
+    let root = tempfile::tempdir().unwrap();
+    let labels = fixture(root.path(), 50);
+    let run = root.path().join("run");
+    let scene = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/scene.robocerebra-mini.toml");
+    let overrides = [
+        "train.planner.question_share=0.25".to_owned(),
+        format!("train.planner.scene_questions={}", scene.display()),
+    ];
+    let overrides: Vec<&str> = overrides.iter().map(String::as_str).collect();
+    let message = train(&config(&labels, &run, &overrides), &StopAfter::new(&[])).unwrap_err().to_string();
+    assert!(
+        message.contains("names no object") && message.contains("scene.robocerebra-mini.toml"),
+        "{message}"
+    );
+    assert!(!run.join("pretrain").exists(), "nothing ran");
+}
+
+#[test]
 fn a_lora_planner_phase_saves_its_adapters_and_feeds_the_selector_phase() {
     let root = tempfile::tempdir().unwrap();
     let labels = fixture(root.path(), 50);
