@@ -238,7 +238,8 @@ impl BoundQuestions {
 }
 
 /// Whether the training row of `sample_id` is a question (chance `share`), and the draw
-/// that picks its object: fixed by the run's seed, so a resumed run asks as it started.
+/// that picks its answer and object ([`BoundQuestions::ask`]): fixed by the run's seed, so
+/// a resumed run asks as it started.
 pub fn draw(sample_id: u64, seed: u64, share: f64) -> Option<u64> {
     let h = splitmix64(sample_id ^ splitmix64(seed ^ 0x5ce7e));
     let unit = (h >> 11) as f64 / (1u64 << 53) as f64;
