@@ -52,8 +52,9 @@ pub struct StopConfig {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Unconfirmed {
-    /// The first actions of the chunk proposed at that decision (an executor that keeps
-    /// acting after its goal can undo it meanwhile).
+    /// The first actions of the chunk proposed at that decision: a release under way
+    /// finishes before the STOP is confirmed, and an executor that keeps acting after its
+    /// goal can undo it meanwhile if the window lasts as long as a grasp.
     Execute,
     /// The hand holds still and the gripper keeps its state, so the window only watches:
     /// an object settling or moved shows before the STOP is confirmed.
@@ -82,8 +83,8 @@ impl Default for SuiteConfig {
             executor: ExecutorNoise { perception: 0.003, bias: 0.06, walk: 0.02 },
             stop: StopConfig {
                 confirmations: 2,
-                unconfirmed_actions: 4,
-                while_unconfirmed: Unconfirmed::Hold,
+                unconfirmed_actions: 1,
+                while_unconfirmed: Unconfirmed::Execute,
                 rule: DecisionRule::StopProbability,
                 threshold: 0.5,
             },

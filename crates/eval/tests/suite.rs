@@ -8,7 +8,7 @@ use sparkvla_data::loader::{ChunkSource, DecisionLoader, LoaderConfig};
 use sparkvla_eval::closed_loop::{Baseline, PlannerChoice, Policy, run_episode};
 use sparkvla_eval::collect::{CollectOptions, CollectSummary, collect};
 use sparkvla_eval::condition::{Condition, RANDOMIZATION_DELAY, RANDOMIZATION_SHIFT};
-use sparkvla_eval::config::SuiteConfig;
+use sparkvla_eval::config::{SuiteConfig, Unconfirmed};
 use sparkvla_eval::results::EpisodeKey;
 use sparkvla_eval::scene::{self, OBJECTS};
 use sparkvla_eval::sim::{Grip, Sim};
@@ -324,4 +324,48 @@ fn learned_policies_run_with_the_oracles_commands_are_named_apart() {
     );
     assert_eq!(named(Baseline::FixedStopHead(10), PlannerChoice::Trained), "fixed-10-stop-head");
     assert_eq!(named(Baseline::FixedOracle(10), PlannerChoice::Oracle), "fixed-10-oracle");
+}
+
+/// The default STOP window runs the proposed chunk's first action while a STOP waits. A
+/// STOP scored with the object still held over its drop point (the frames just before a
+/// put's goal look like the ones after it) is then revoked by the release, and a STOP at the
+/// goal is confirmed before the executor, which keeps acting after its goal, takes the
+/// object back: it descends onto it and closes only from the third action on.
+#[test]
+fn the_stop_window_lets_a_release_finish_and_ends_before_a_placed_object_is_taken_back() {
+    let config = SuiteConfig::default();
+    assert_eq!(config.stop.while_unconfirmed, Unconfirmed::Execute);
+    let window = config.stop.unconfirmed_actions;
+    let mut sim = Sim::new(32, false).unwrap();
+    for case in 0..5 {
+        let task = Task::generate(Family::Arrange, Split::Test.seed(Family::Arrange, case));
+        sim.reset(&task.layout);
+        let put = task.subtasks[0];
+        let object = put.related_object().expect("arrange puts");
+        // The expert's hand to the drop point: the object held, the next action opens.
+        let mut steps = 0;
+        loop {
+            let world = sim.world();
+            let action = skill::act(&put, &world);
+            if world.held == Some(Grip::Object(object)) && action[6] < 0.0 {
+                break;
+            }
+            sim.step(&action);
+            steps += 1;
+            assert!(steps < config.steps_per_subtask, "case {case}: never reached the drop point");
+        }
+        assert!(!put.done(&sim.world()), "case {case}: done before the release");
+        for _ in 0..window {
+            sim.step(&skill::act(&put, &sim.world()));
+        }
+        assert!(put.done(&sim.world()), "case {case}: not placed {window} action(s) after the drop point");
+        let mut kept = 0;
+        while put.done(&sim.world()) && kept < 10 {
+            sim.step(&skill::act(&put, &sim.world()));
+            kept += 1;
+        }
+        assert!(kept > window, "case {case}: taken back within the window ({kept} actions)");
+        // Four executed actions, the longest window tried on val, take it back every time.
+        assert!(kept <= 4, "case {case}: the executor left the placed object alone for {kept} actions");
+    }
 }
