@@ -52,9 +52,10 @@ pub struct StopConfig {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Unconfirmed {
-    /// The first actions of the chunk proposed at that decision: a release under way
-    /// finishes before the STOP is confirmed, and an executor that keeps acting after its
-    /// goal can undo it meanwhile if the window lasts as long as a grasp.
+    /// The first actions of the chunk proposed at that decision: the second look sees the
+    /// scene moved on (a release finished, or the selector goes on), and an executor that
+    /// keeps acting after its goal undoes it if the window reaches its next grasp (in this
+    /// suite, from the third action after the goal).
     Execute,
     /// The hand holds still and the gripper keeps its state, so the window only watches:
     /// an object settling or moved shows before the STOP is confirmed.

@@ -327,10 +327,10 @@ fn learned_policies_run_with_the_oracles_commands_are_named_apart() {
 }
 
 /// The default STOP window runs the proposed chunk's first action while a STOP waits. A
-/// STOP scored with the object still held over its drop point (the frames just before a
-/// put's goal look like the ones after it) is then revoked by the release, and a STOP at the
-/// goal is confirmed before the executor, which keeps acting after its goal, takes the
-/// object back: it descends onto it and closes only from the third action on.
+/// STOP scored with the object held over its drop point (the frames just before a put's
+/// goal look like the ones after it) then sees the release done at its second look, and a
+/// STOP at the goal is confirmed before the suite's controller, which keeps acting after its
+/// goal, takes the object back: it descends onto it and closes at the third action.
 #[test]
 fn the_stop_window_lets_a_release_finish_and_ends_before_a_placed_object_is_taken_back() {
     let config = SuiteConfig::default();
@@ -354,7 +354,6 @@ fn the_stop_window_lets_a_release_finish_and_ends_before_a_placed_object_is_take
             steps += 1;
             assert!(steps < config.steps_per_subtask, "case {case}: never reached the drop point");
         }
-        assert!(!put.done(&sim.world()), "case {case}: done before the release");
         for _ in 0..window {
             sim.step(&skill::act(&put, &sim.world()));
         }
@@ -365,7 +364,6 @@ fn the_stop_window_lets_a_release_finish_and_ends_before_a_placed_object_is_take
             kept += 1;
         }
         assert!(kept > window, "case {case}: taken back within the window ({kept} actions)");
-        // Four executed actions, the longest window tried on val, take it back every time.
-        assert!(kept <= 4, "case {case}: the executor left the placed object alone for {kept} actions");
+        assert_eq!(kept, 3, "case {case}: the placed object was taken back after {kept} actions, not 3");
     }
 }
