@@ -30,6 +30,9 @@ pub const RANDOMIZATION_DELAY: usize = 10;
 pub const RANDOMIZATION_SHIFT: f64 = 0.15;
 /// Chance that the moved object is the current subtask's related object.
 pub const RELATED_OBJECT_CHANCE: f64 = 0.5;
+/// Least distance in the table plane between a moved object's new centre and any other
+/// object's: two cubes turned by 45° touch at `2 · √2 · half-size`.
+pub const CLEARANCE: f64 = 2.0 * std::f64::consts::SQRT_2 * scene::OBJECT_HALF;
 
 impl Condition {
     /// In the paper's Table 2 order.
@@ -146,7 +149,10 @@ impl Randomizer {
 
     /// Moves the current subtask's related object with probability 0.5, else another
     /// movable object, by the alternating ±0.15 m in `y`. Objects in the gripper or in a
-    /// closed drawer are not movable; with none movable nothing happens.
+    /// closed drawer are not movable; with none movable nothing happens. Where another
+    /// object stands within [`CLEARANCE`] of the spot the move would drop it on, it goes the
+    /// other way, and with both ways blocked nothing is moved: an object dropped into another
+    /// is thrown out of it by the contact solver, off the table.
     pub fn perturb(
         &mut self,
         sim: &mut Sim,
@@ -167,8 +173,17 @@ impl Randomizer {
             (None, _, true) => return None,
         };
         let from = world.objects[object];
-        let y = (from[1] + self.next_sign * RANDOMIZATION_SHIFT).clamp(-0.3, 0.3);
+        let sign = self.next_sign;
         self.next_sign = -self.next_sign;
+        let clear = |y: f64| {
+            (0..OBJECTS.len())
+                .filter(|&i| i != object)
+                .all(|i| (world.objects[i][0] - from[0]).hypot(world.objects[i][1] - y) >= CLEARANCE)
+        };
+        let y = [sign, -sign]
+            .into_iter()
+            .map(|s| (from[1] + s * RANDOMIZATION_SHIFT).clamp(-0.3, 0.3))
+            .find(|&y| clear(y))?;
         // Dropped from just above its resting height, wherever it lands.
         let to = [from[0], y, from[2].max(scene::OBJECT_HALF) + 0.005];
         sim.place(object, to);
@@ -179,6 +194,39 @@ impl Randomizer {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::sim::Layout;
+
+    #[test]
+    fn a_randomized_object_is_never_dropped_onto_another() {
+        // The cylinder at y 0.035 has the cube 0.15 m behind it, where its first move (+y)
+        // would drop it: the layout that sent cylinders off the table.
+        let z = scene::OBJECT_HALF;
+        let layout = Layout {
+            objects: [[-0.19, 0.185, z], [0.26, -0.2, z], [-0.19, 0.035, z], [0.12, -0.2, z]],
+            drawers: [0.0; 2],
+        };
+        let mut sim = Sim::new(32, false).unwrap();
+        let mut detours = 0;
+        for seed in 0..64 {
+            sim.reset(&layout);
+            let mut randomizer = Randomizer::new(seed);
+            let p = randomizer.perturb(&mut sim, Some(2), RANDOMIZATION_DELAY, 0).expect("a movable object");
+            for (i, other) in layout.objects.iter().enumerate().filter(|&(i, _)| i != p.object) {
+                let gap = (other[0] - p.to[0]).hypot(other[1] - p.to[1]);
+                assert!(
+                    gap >= CLEARANCE,
+                    "seed {seed}: object {} dropped {gap:.3} m from object {i}",
+                    p.object
+                );
+            }
+            // The first move goes +y unless that spot is taken.
+            if p.to[1] < p.from[1] {
+                assert_eq!(p.object, 2, "seed {seed}: only the blocked cylinder turns back");
+                detours += 1;
+            }
+        }
+        assert!(detours > 0, "the blocked cylinder was drawn and moved the other way");
+    }
 
     #[test]
     fn condition_lists_parse() {

@@ -94,7 +94,7 @@ fn grasping_carries_an_object_and_a_handle_slides_its_drawer() {
 }
 
 #[test]
-fn dynamic_randomization_moves_one_object_per_subtask_ten_steps_in_alternating_directions() {
+fn dynamic_randomization_moves_one_object_per_subtask_ten_steps_in_alternating_directions_where_clear() {
     let mut sim = Sim::new(32, true).unwrap();
     let config = SuiteConfig::default();
     for case in 0..2 {
@@ -118,8 +118,14 @@ fn dynamic_randomization_moves_one_object_per_subtask_ten_steps_in_alternating_d
         for (p, onset) in result.perturbations.iter().zip(&onsets) {
             assert_eq!(p.step, onset + RANDOMIZATION_DELAY);
             let dy = p.to[1] - p.from[1];
-            let expected = (p.from[1] + sign * RANDOMIZATION_SHIFT).clamp(-0.3, 0.3) - p.from[1];
-            assert!((dy - expected).abs() < 1e-9, "moved by {dy}, expected {expected}");
+            // The other way where the alternating one would drop it onto another object
+            // (`condition::tests` checks which).
+            let expected =
+                [sign, -sign].map(|s| (p.from[1] + s * RANDOMIZATION_SHIFT).clamp(-0.3, 0.3) - p.from[1]);
+            assert!(
+                expected.iter().any(|e| (dy - e).abs() < 1e-9),
+                "moved by {dy}, expected one of {expected:?}"
+            );
             assert_eq!((p.to[0], p.from[0]), (p.from[0], p.to[0]), "only y changes");
             sign = -sign;
         }
