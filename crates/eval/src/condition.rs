@@ -12,7 +12,8 @@ use serde::{Deserialize, Serialize};
 pub enum Condition {
     /// No perturbation.
     Ideal,
-    /// Once per subtask, 10 steps after its onset, an object is moved by ±0.15 m in `y`.
+    /// Once per subtask, 10 steps after its onset, an object is moved by ±0.15 m in `y`
+    /// (not onto another object: [`Randomizer::perturb`]).
     DynamicRandomization,
     /// The scene starts with subtask 1 already done; the commands still start at subtask 1.
     DynamicObservation,
@@ -152,7 +153,8 @@ impl Randomizer {
     /// closed drawer are not movable; with none movable nothing happens. Where another
     /// object stands within [`CLEARANCE`] of the spot the move would drop it on, it goes the
     /// other way, and with both ways blocked nothing is moved: an object dropped into another
-    /// is thrown out of it by the contact solver, off the table.
+    /// is thrown out of it by the contact solver, off the table. The sign alternates over the
+    /// draws, whichever way a draw went, so after a detour the next move goes the same way.
     pub fn perturb(
         &mut self,
         sim: &mut Sim,

@@ -94,7 +94,7 @@ fn grasping_carries_an_object_and_a_handle_slides_its_drawer() {
 }
 
 #[test]
-fn dynamic_randomization_moves_one_object_per_subtask_ten_steps_in_alternating_directions_where_clear() {
+fn dynamic_randomization_moves_one_object_per_subtask_ten_steps_in_either_direction() {
     let mut sim = Sim::new(32, true).unwrap();
     let config = SuiteConfig::default();
     for case in 0..2 {
@@ -119,7 +119,8 @@ fn dynamic_randomization_moves_one_object_per_subtask_ten_steps_in_alternating_d
             assert_eq!(p.step, onset + RANDOMIZATION_DELAY);
             let dy = p.to[1] - p.from[1];
             // The other way where the alternating one would drop it onto another object
-            // (`condition::tests` checks which).
+            // (`condition::tests` checks when); these cases block no move both ways, which
+            // would leave a subtask without one.
             let expected =
                 [sign, -sign].map(|s| (p.from[1] + s * RANDOMIZATION_SHIFT).clamp(-0.3, 0.3) - p.from[1]);
             assert!(
