@@ -98,7 +98,7 @@ fn slide(world: &World, d: usize, goal: f64, subtask: &Subtask) -> [f32; ACTION_
             }
         }
         Some(_) => release_and_rise(hand),
-        None if subtask.done(world) => motion(hand, [hand[0], hand[1], TRAVEL_Z], false),
+        None if subtask.drawer_in_place(world) => motion(hand, [hand[0], hand[1], TRAVEL_Z], false),
         None => approach_and_close(hand, grasp_pose(scene::handle_position(d, world.drawers[d]))),
     }
 }

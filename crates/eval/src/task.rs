@@ -42,6 +42,11 @@ pub enum Subtask {
 pub const OPEN_SHARE: f64 = 0.8;
 /// A drawer counts as closed below this opening.
 pub const CLOSED_BELOW: f64 = 0.01;
+/// A drawer subtask ends with the hand risen to this height after letting go of the handle.
+/// At the handle the hand hides the opened drawer's inside from the agent view, and the
+/// wrist camera looks at the handle; from here the wrist camera looks into the drawer, so
+/// the frame that decides the next command (is the object in it?) shows what it holds.
+pub const CLEAR_OF_HANDLE: f64 = 0.18;
 
 impl Subtask {
     /// The command the planner should produce for this subtask.
@@ -99,10 +104,21 @@ impl Subtask {
             Self::Put { object, place, .. } => {
                 world.held != Some(Grip::Object(object)) && is_in(world, object, place)
             }
-            Self::Open(d) => {
-                world.held != Some(Grip::Handle(d)) && world.drawers[d] > OPEN_SHARE * scene::DRAWER_TRAVEL
+            Self::Open(d) | Self::Close(d) => {
+                self.drawer_in_place(world)
+                    && world.held != Some(Grip::Handle(d))
+                    && world.hand[2] >= CLEAR_OF_HANDLE
             }
-            Self::Close(d) => world.held != Some(Grip::Handle(d)) && world.drawers[d] < CLOSED_BELOW,
+        }
+    }
+
+    /// For a drawer subtask, whether its drawer has reached the goal opening, held or not;
+    /// false for a placement.
+    pub fn drawer_in_place(&self, world: &World) -> bool {
+        match *self {
+            Self::Open(d) => world.drawers[d] > OPEN_SHARE * scene::DRAWER_TRAVEL,
+            Self::Close(d) => world.drawers[d] < CLOSED_BELOW,
+            Self::Put { .. } => false,
         }
     }
 }
@@ -425,6 +441,9 @@ mod tests {
         assert!(!Subtask::Open(0).done(&half));
         let holding = world([AWAY; 4], [0.13, 0.0], Some(Grip::Handle(0)));
         assert!(!Subtask::Open(0).done(&holding), "the handle is still held");
+        let at_handle = World { hand: scene::handle_position(0, 0.13), ..open.clone() };
+        assert!(!Subtask::Open(0).done(&at_handle), "let go, but not yet risen clear of the drawer");
+        assert!(Subtask::Open(0).drawer_in_place(&at_handle));
     }
 
     #[test]

@@ -319,6 +319,39 @@ fn decisions_record_how_far_the_gripper_is_from_what_the_subtask_works_towards()
     assert_eq!(skill::focus(put, &world), world.objects[object]);
 }
 
+/// Find-and-fetch decides its next command (fetch, or close and try the other drawer) at
+/// the frame that ends "open the left drawer": there the wrist camera must show whether the
+/// object lies in it. At the handle it shows the handle alone, and in the agent view the
+/// hand hides the drawer's inside, so the subtask ends with the hand risen clear of it.
+#[test]
+fn the_wrist_view_where_a_drawer_is_opened_shows_what_the_drawer_holds() {
+    let mut sim = Sim::new(64, true).unwrap();
+    let task = Task::generate(Family::FindAndFetch, Split::Test.seed(Family::FindAndFetch, 0));
+    sim.reset(&task.layout);
+    let object = 0;
+    sim.place(object, scene::drawer_centre(0, 0.0));
+    let open = Subtask::Open(0);
+    for _ in 0..SuiteConfig::default().steps_per_subtask {
+        let world = sim.world();
+        if open.done(&world) {
+            break;
+        }
+        sim.step(&skill::act(&open, &world));
+    }
+    assert!(open.done(&sim.world()), "the expert opens the drawer");
+    let with_object = sim.observe().unwrap().images[1].clone();
+    // Under the table top, out of the wrist camera's sight.
+    sim.place(object, [0.0, 0.0, -0.5]);
+    let without = sim.observe().unwrap().images[1].clone();
+    let changed = with_object
+        .chunks(3)
+        .zip(without.chunks(3))
+        .filter(|(a, b)| a.iter().zip(b.iter()).any(|(x, y)| x.abs_diff(*y) > 40))
+        .count();
+    // The 5 cm object about 20 cm below the wrist camera covers some 10 × 8 of its 64² pixels.
+    assert!(changed >= 40, "the object in the opened drawer changes {changed} wrist pixels");
+}
+
 #[test]
 fn learned_policies_run_with_the_oracles_commands_are_named_apart() {
     let named = |baseline, planner| Policy { baseline, planner, models: None, horizon: 50 }.name();
