@@ -24,8 +24,7 @@ elapsed "collecting"
 # and reads the scene only with this much. Its greedy commands on val: 96.4 % exact after
 # 500–800 steps, against 89.3 % from 120 + 120 (on the same pretrained weights), where it
 # had learnt its training segments by heart (training loss 0.003) by step 600; 61 % from
-# 40 + 40. The selector's 3,000 steps stay: held-out Stop Acc. rose from 72.8 % after 1,000
-# to 82.4 % at step 1,500 of 3,000 on 120 + 120. With chance 0.3 each, an episode starts
+# 40 + 40. With chance 0.3 each, an episode starts
 # after its first subtask (as under Dyn. Obs., where the planner otherwise writes the second
 # command first) and has objects moved under it (as under Dyn. Rand.): selector SR on val
 # 68.3 → 78.3 % with the oracle's commands, 50.0 → 55.0 % with the trained planner.
@@ -51,20 +50,26 @@ elapsed "pretraining, then training the planner and the selector"
 # says why. The planner phase regresses the simulator state at each segment's onset from
 # the state that decides the command's first word: its greedy commands on the onsets of 80
 # val demonstrations, 89.2 / 91.0 % exact without and 97.0 / 94.0 % with it (train.seed 7 / 8;
-# README: "Reading the scene where the command is decided").
+# README: "Reading the scene where the command is decided"). The selector and the stop head
+# take 2,000 steps each: on val the selector's SR was 65.0 / 79.6 % (its planner / the oracle's
+# commands) after 2,000 against 61.2 / 75.8 % after 3,000, for a third less time (README:
+# "Fewer selector steps, a surer STOP"). Validating and checkpointing every 500 steps, not
+# 100, takes 6–10 % off each phase.
 "$bin" train --config configs/mini.toml --set data.labels="$run/labels" --set data.validation="$run/labels-val" \
-    --set train.run_dir="$run/train" --set train.pretrain.environment_weight=1 \
+    --set train.run_dir="$run/train" --set train.validate_every=500 --set train.checkpoint_every=500 \
+    --set train.pretrain.environment_weight=1 \
     --set train.pretrain.steps=900 --set train.pretrain.warmup=90 \
     --set train.planner.steps=800 --set train.planner.warmup=80 --set train.planner.environment_weight=1 \
-    --set train.selector.steps=3000 --set train.selector.warmup=300 --set train.selector.chunk=mixed
+    --set train.selector.steps=2000 --set train.selector.warmup=200 --set train.selector.chunk=mixed
 # The trained selector as a portable policy bundle: the evaluations below run from it.
 "$bin" export --checkpoint "$run/train" --out "$run/policy"
 "$bin" eval offline --policy "$run/policy" --labels "$run/labels-val" --out "$run/eval/offline"
 elapsed "training the stop-head baseline on the same planner, labels and budget"
 "$bin" train --config configs/mini.toml --set data.labels="$run/labels" --set data.validation="$run/labels-val" \
-    --set train.run_dir="$run/train-stop-head" --set 'train.phases=["selector"]' \
-    --set train.selector.planner="$run/train/planner" --set train.selector.objective=stop-head \
-    --set train.selector.steps=3000 --set train.selector.warmup=300 --set train.selector.chunk=mixed
+    --set train.run_dir="$run/train-stop-head" --set train.validate_every=500 --set train.checkpoint_every=500 \
+    --set 'train.phases=["selector"]' --set train.selector.planner="$run/train/planner" \
+    --set train.selector.objective=stop-head \
+    --set train.selector.steps=2000 --set train.selector.warmup=200 --set train.selector.chunk=mixed
 elapsed "closed-loop evaluation"
 "$bin" eval sim --policy "$run/policy" --conditions all --cases "$cases" --out "$run/eval/selector"
 "$bin" eval sim --policy "$run/policy" --planner oracle --conditions all --cases "$cases" \

@@ -4,6 +4,7 @@ mod commands;
 mod progress;
 
 use clap::{Parser, Subcommand};
+use sparkvla_eval::sim::SOFTWARE_RASTERIZER_THREADS;
 use std::process::ExitCode;
 
 /// Train and evaluate the stop-aware action-prefix selector of SparkVLA.
@@ -61,7 +62,19 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     }
 }
 
+/// Sets [`SOFTWARE_RASTERIZER_THREADS`] to 0 unless the environment sets it (its docs say
+/// why). The workspace's one `unsafe`: the environment may only change while no other thread
+/// can read it, so this runs first in `main`.
+#[allow(unsafe_code)]
+fn render_in_calling_thread() {
+    if std::env::var_os(SOFTWARE_RASTERIZER_THREADS).is_none() {
+        // SAFETY: `main` calls this before anything starts a thread.
+        unsafe { std::env::set_var(SOFTWARE_RASTERIZER_THREADS, "0") };
+    }
+}
+
 fn main() -> ExitCode {
+    render_in_calling_thread();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_env("SPARKVLA_LOG").unwrap_or_else(|_| "warn".into()),

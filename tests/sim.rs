@@ -512,3 +512,22 @@ fn simulator_mistakes_are_one_line_errors() {
         assert_eq!(stderr.trim().lines().count(), 1, "{args:?}: {stderr}");
     }
 }
+
+#[test]
+fn the_cli_renders_in_the_calling_thread_unless_the_environment_says_otherwise() {
+    let bench = |threads: Option<&str>| {
+        let mut command = std::process::Command::new(env!("CARGO_BIN_EXE_sparkvla"));
+        command.args(["bench", "rollout", "--episodes", "1"]);
+        match threads {
+            Some(value) => command.env("LP_NUM_THREADS", value),
+            None => command.env_remove("LP_NUM_THREADS"),
+        };
+        let out = command.output().expect("the binary runs");
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        String::from_utf8(out.stdout).unwrap()
+    };
+    let printed = bench(None);
+    assert!(printed.contains("LP_NUM_THREADS=0)"), "{printed}");
+    let printed = bench(Some("2"));
+    assert!(printed.contains("LP_NUM_THREADS=2)"), "{printed}");
+}

@@ -10,7 +10,7 @@ use sparkvla_eval::condition::Condition;
 use sparkvla_eval::config::SuiteConfig;
 use sparkvla_eval::policy::TrainedModels;
 use sparkvla_eval::results::EpisodeKey;
-use sparkvla_eval::sim::Sim;
+use sparkvla_eval::sim::{SOFTWARE_RASTERIZER_THREADS, Sim};
 use sparkvla_eval::skill;
 use sparkvla_eval::task::Split;
 use sparkvla_model::device::DeviceKind;
@@ -76,9 +76,12 @@ pub fn rollout(args: RolloutBench) -> anyhow::Result<()> {
         steps += run_episode(&mut sim, &policy, key, &config, false)?.steps;
     }
     let rate = steps as f64 / start.elapsed().as_secs_f64();
+    // The rasterizer's threads decide the rendered rate on a machine without a GPU.
+    let rasterizer = std::env::var(SOFTWARE_RASTERIZER_THREADS)
+        .map_or_else(|_| "Mesa's default".to_owned(), |v| format!("{SOFTWARE_RASTERIZER_THREADS}={v}"));
     println!(
-        "rollout ({} ideal episodes, {}² agent-view + wrist images, 1 thread): {rate:.0} control steps/s rendered, \
-         {bare_rate:.0} without rendering (ratio {:.2}) — target ≥ 200 steps/s",
+        "rollout ({} ideal episodes, {}² agent-view + wrist images, 1 thread, {rasterizer}): {rate:.0} control \
+         steps/s rendered, {bare_rate:.0} without rendering (ratio {:.2}) — target ≥ 200 steps/s",
         args.episodes,
         args.image_size,
         rate / bare_rate

@@ -87,7 +87,7 @@ impl Default for SuiteConfig {
                 unconfirmed_actions: 1,
                 while_unconfirmed: Unconfirmed::Execute,
                 rule: DecisionRule::StopProbability,
-                threshold: 0.5,
+                threshold: 0.8,
             },
             rollout: RolloutConfig {
                 prefixes: vec![10, 25, 50],

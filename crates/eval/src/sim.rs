@@ -30,6 +30,15 @@ pub const HANDLE_TOLERANCE: [f64; 3] = [0.03, 0.018, 0.02];
 /// Where the hand may go: above the table, inside its edges.
 const WORKSPACE: [[f64; 2]; 3] = [[-0.42, 0.42], [-0.32, 0.32], [0.04, 0.4]];
 
+/// The variable that sets how many threads Mesa's software rasterizer (llvmpipe, what EGL
+/// renders with where no GPU driver is installed) starts for each context. `sparkvla` sets it
+/// to 0 where the environment leaves it unset, so each renderer rasterizes in the thread that
+/// renders: llvmpipe bins a frame into 64-pixel tiles for its threads, a 64² frame is one
+/// tile, and the episode workers already keep every core busy. Rollouts were collected in
+/// 30–37 % less time, and `bench rollout` ran 1.6× the control steps per second, with
+/// identical images (README, "Rendering in the calling thread"). A GPU's EGL driver ignores it.
+pub const SOFTWARE_RASTERIZER_THREADS: &str = "LP_NUM_THREADS";
+
 /// What the gripper holds.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub enum Grip {
