@@ -53,8 +53,9 @@ elapsed "pretraining, then training the planner and the selector"
 # README: "Reading the scene where the command is decided"). The selector and the stop head
 # take 2,000 steps each: on val the selector's SR was 65.0 / 79.6 % (its planner / the oracle's
 # commands) after 2,000 against 61.2 / 75.8 % after 3,000, for a third less time (README:
-# "Fewer selector steps, a surer STOP"). Validating and checkpointing every 500 steps, not
-# 100, takes 6–10 % off each phase.
+# "Fewer selector steps, a surer STOP"). Validation and checkpoints every 500 steps, not
+# 100: at 100 the selector phases spent 5.5–8.5 % of their time between steps, the
+# pretraining about 10 %.
 "$bin" train --config configs/mini.toml --set data.labels="$run/labels" --set data.validation="$run/labels-val" \
     --set train.run_dir="$run/train" --set train.validate_every=500 --set train.checkpoint_every=500 \
     --set train.pretrain.environment_weight=1 \
