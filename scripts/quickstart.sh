@@ -38,7 +38,7 @@ elapsed "collecting"
     --config configs/labels.robocerebra-mini.toml
 "$bin" labels build --dataset "$run/demos-val" --dataset "$run/rollouts-val" --out "$run/labels-val" \
     --config configs/labels.robocerebra-mini.toml
-elapsed "pretraining, then training the planner and the selector"
+elapsed "pretraining, then training the planner"
 # The suite records simulator state, so the pretraining also regresses it (an auxiliary
 # target; the policy never reads it): held-out planner exact match 58 % against 43 % without.
 # 900 pretraining steps, not 300: the planner then sees whether the fetched object lies in
@@ -58,19 +58,40 @@ elapsed "pretraining, then training the planner and the selector"
 # pretraining about 10 %.
 "$bin" train --config configs/mini.toml --set data.labels="$run/labels" --set data.validation="$run/labels-val" \
     --set train.run_dir="$run/train" --set train.validate_every=500 --set train.checkpoint_every=500 \
+    --set 'train.phases=["pretrain", "planner"]' \
     --set train.pretrain.environment_weight=1 \
     --set train.pretrain.steps=900 --set train.pretrain.warmup=90 \
-    --set train.planner.steps=800 --set train.planner.warmup=80 --set train.planner.environment_weight=1 \
-    --set train.selector.steps=2000 --set train.selector.warmup=200 --set train.selector.chunk=mixed
-# The trained selector as a portable policy bundle: the evaluations below run from it.
-"$bin" export --checkpoint "$run/train" --out "$run/policy"
-"$bin" eval offline --policy "$run/policy" --labels "$run/labels-val" --out "$run/eval/offline"
-elapsed "training the stop-head baseline on the same planner, labels and budget"
-"$bin" train --config configs/mini.toml --set data.labels="$run/labels" --set data.validation="$run/labels-val" \
-    --set train.run_dir="$run/train-stop-head" --set train.validate_every=500 --set train.checkpoint_every=500 \
-    --set 'train.phases=["selector"]' --set train.selector.planner="$run/train/planner" \
-    --set train.selector.objective=stop-head \
-    --set train.selector.steps=2000 --set train.selector.warmup=200 --set train.selector.chunk=mixed
+    --set train.planner.steps=800 --set train.planner.warmup=80 --set train.planner.environment_weight=1
+elapsed "training the selector and, beside it, the stop-head baseline on the same planner, labels and budget"
+# The two runs side by side: one run keeps two cores busy only part of the time, so together
+# they take about two thirds of their time one after the other, and each trains the same
+# weights as alone (README: "The selector and the stop head side by side"). Their output goes
+# to a log each, printed when both are done.
+selector_args=(--config configs/mini.toml --set data.labels="$run/labels" --set data.validation="$run/labels-val"
+  --set train.validate_every=500 --set train.checkpoint_every=500
+  --set 'train.phases=["selector"]' --set train.selector.planner="$run/train/planner"
+  --set train.selector.steps=2000 --set train.selector.warmup=200 --set train.selector.chunk=mixed)
+trap 'kill $(jobs -p) 2> /dev/null || true' EXIT
+# The trained selector, then its portable policy bundle (the evaluations below run from it)
+# and its offline evaluation.
+(
+  "$bin" train "${selector_args[@]}" --set train.run_dir="$run/train-selector" &&
+    "$bin" export --checkpoint "$run/train-selector" --out "$run/policy" &&
+    "$bin" eval offline --policy "$run/policy" --labels "$run/labels-val" --out "$run/eval/offline"
+) > "$run/train-selector.log" 2>&1 &
+selector_job=$!
+"$bin" train "${selector_args[@]}" --set train.run_dir="$run/train-stop-head" \
+    --set train.selector.objective=stop-head > "$run/train-stop-head.log" 2>&1 &
+stop_head_job=$!
+selector_status=0
+stop_head_status=0
+wait "$selector_job" || selector_status=$?
+wait "$stop_head_job" || stop_head_status=$?
+cat "$run/train-selector.log" "$run/train-stop-head.log"
+if [ "$selector_status" -ne 0 ] || [ "$stop_head_status" -ne 0 ]; then
+  echo "quickstart: the selector (exit $selector_status, $run/train-selector.log) or the stop head (exit $stop_head_status, $run/train-stop-head.log) failed" >&2
+  exit 1
+fi
 elapsed "closed-loop evaluation"
 "$bin" eval sim --policy "$run/policy" --conditions all --cases "$cases" --out "$run/eval/selector"
 "$bin" eval sim --policy "$run/policy" --planner oracle --conditions all --cases "$cases" \
