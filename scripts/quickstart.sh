@@ -64,9 +64,9 @@ elapsed "pretraining, then training the planner"
     --set train.planner.steps=800 --set train.planner.warmup=80 --set train.planner.environment_weight=1
 elapsed "training the selector and, beside it, the stop-head baseline on the same planner, labels and budget"
 # The two runs side by side: one run keeps two cores busy only part of the time, so together
-# they take about two thirds of their time one after the other, and each trains the same
-# weights as alone (README: "The selector and the stop head side by side"). Their output goes
-# to a log each, printed when both are done.
+# they do 160–170 samples/s against 128–156 for one alone, and each trains the same weights as
+# alone (README: "The selector and the stop head side by side"). Their output goes to a log
+# each, printed when both are done.
 selector_args=(--config configs/mini.toml --set data.labels="$run/labels" --set data.validation="$run/labels-val"
   --set train.validate_every=500 --set train.checkpoint_every=500
   --set 'train.phases=["selector"]' --set train.selector.planner="$run/train/planner"
