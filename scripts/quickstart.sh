@@ -42,20 +42,13 @@ elapsed "pretraining, then training the planner"
 # The suite records simulator state, so the pretraining also regresses it (an auxiliary
 # target; the policy never reads it): held-out planner exact match 58 % against 43 % without.
 # 900 pretraining steps, not 300: the planner then sees whether the fetched object lies in
-# the opened drawer (14 → 3 wrong of the val cases' drawer decisions). The selector scores
-# recorded and proposed chunks at even odds: on recorded chunks alone it learns that the
-# next subtask's motion means STOP, never shown in the loop, and keeps going after goals
-# (closed-loop stop accuracy 55 → 93 % on val). README: "Pretraining longer, mixed chunks".
-# The selector (and the stop head) train their copy of the vision tower: configs/mini.toml
-# says why. The planner phase regresses the simulator state at each segment's onset from
-# the state that decides the command's first word: its greedy commands on the onsets of 80
-# val demonstrations, 89.2 / 91.0 % exact without and 97.0 / 94.0 % with it (train.seed 7 / 8;
-# README: "Reading the scene where the command is decided"). The selector and the stop head
-# take 2,000 steps each: on val the selector's SR was 65.0 / 79.6 % (its planner / the oracle's
-# commands) after 2,000 against 61.2 / 75.8 % after 3,000, for a third less time (README:
-# "Fewer selector steps, a surer STOP"). Validation and checkpoints every 500 steps, not
-# 100: at 100 the selector phases spent 5.5–8.5 % of their time between steps, the
-# pretraining about 10 %.
+# the opened drawer (14 → 3 wrong of the val cases' drawer decisions). README: "Pretraining
+# longer, mixed chunks". The planner phase regresses the simulator state at each segment's
+# onset from the state that decides the command's first word: its greedy commands on the
+# onsets of 80 val demonstrations, 89.2 / 91.0 % exact without and 97.0 / 94.0 % with it
+# (train.seed 7 / 8; README: "Reading the scene where the command is decided"). Validation
+# and checkpoints every 500 steps, not 100 (here and for the selector below): at 100 the
+# selector phases spent 5.5–8.5 % of their time between steps, the pretraining about 10 %.
 "$bin" train --config configs/mini.toml --set data.labels="$run/labels" --set data.validation="$run/labels-val" \
     --set train.run_dir="$run/train" --set train.validate_every=500 --set train.checkpoint_every=500 \
     --set 'train.phases=["pretrain", "planner"]' \
@@ -66,7 +59,13 @@ elapsed "training the selector and, beside it, the stop-head baseline on the sam
 # The two runs side by side: one run keeps two cores busy only part of the time, so together
 # they do 160–170 samples/s against 128–156 for one alone, and each trains the same weights as
 # alone (README: "The selector and the stop head side by side"). Their output goes to a log
-# each, printed when both are done.
+# each, printed when both are done. Both score recorded and proposed chunks at even odds: on
+# recorded chunks alone the selector learns that the next subtask's motion means STOP, never
+# shown in the loop, and keeps going after goals (closed-loop stop accuracy 55 → 93 % on val;
+# README: "Pretraining longer, mixed chunks"). Both train their copy of the vision tower
+# (configs/mini.toml says why). They take 2,000 steps each: on val the selector's SR was
+# 65.0 / 79.6 % (its planner / the oracle's commands) after 2,000 against 61.2 / 75.8 % after
+# 3,000, for a third less time (README: "Fewer selector steps, a surer STOP").
 selector_args=(--config configs/mini.toml --set data.labels="$run/labels" --set data.validation="$run/labels-val"
   --set train.validate_every=500 --set train.checkpoint_every=500
   --set 'train.phases=["selector"]' --set train.selector.planner="$run/train/planner"
